@@ -1,0 +1,179 @@
+"""The functional pixel env: `reset(key)`, `step(state, action)`, in the Brax/Playground style."""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from mujoco import mjx
+
+from cibc_jax.envs.physics import Simulator, adjust_for_mjx, load_dm_control_model
+from cibc_jax.envs.render import Renderer
+from cibc_jax.envs.tasks import REGISTRY, TASKS, Task
+
+EPISODE_CONTROL_STEPS = 1000  # dm_control's time limit, in control steps, for every task here
+
+
+@struct.dataclass
+class State:
+    """One env's state. Batched envs carry a leading axis on every leaf."""
+    data: mjx.Data
+    obs: jax.Array        # uint8 (H, W, 3 * frame_stack), newest frame last
+    reward: jax.Array     # reward of the last agent step (summed over action repeats)
+    done: jax.Array       # termination
+    truncated: jax.Array  # time limit reached (not a termination: bootstrap through it)
+    info: dict[str, Any]
+    metrics: dict[str, jax.Array]
+
+
+class Env:
+    """A DeepMind Control task on MJX that observes its own rendered pixels.
+
+    One `step` is one agent step: the action is held for `action_repeat` control
+    steps and their rewards are summed (PlaNet/CURL protocol). An episode is always
+    `episode_length` control steps, so returns are comparable to published DMC ones.
+    """
+
+    def __init__(self, task: Task, *, height: int = 84, width: int = 84, frame_stack: int = 3,
+                 action_repeat: int | None = None, episode_length: int = EPISODE_CONTROL_STEPS,
+                 camera_id: int | None = None, iterations: int = 4, ls_iterations: int = 8):
+        if frame_stack < 1:
+            raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+        self._task = task
+        self.action_repeat = int(action_repeat or task.action_repeat)
+        if self.action_repeat < 1:
+            raise ValueError(f"action_repeat must be >= 1, got {self.action_repeat}")
+        if episode_length % self.action_repeat:
+            raise ValueError(f"episode_length {episode_length} is not a multiple of "
+                             f"action_repeat {self.action_repeat}")
+        self.episode_length = int(episode_length)
+        self.max_agent_steps = self.episode_length // self.action_repeat
+        self.frame_stack = int(frame_stack)
+        model = load_dm_control_model(task.domain)
+        task.adjust_model(model)
+        adjust_for_mjx(model, iterations, ls_iterations)
+        self.sim = Simulator(model, task.control_timestep)
+        task.bind(self.sim)
+        self.renderer = Renderer(model, height, width, task.camera_id if camera_id is None else camera_id)
+        self._ctrl_lo, self._ctrl_hi = self.sim.ctrl_range
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def task(self) -> str:
+        return self._task.task_name
+
+    @property
+    def action_size(self) -> int:
+        return int(self.sim.mj_model.nu)
+
+    @property
+    def observation_shape(self) -> tuple[int, int, int]:
+        return (self.renderer.height, self.renderer.width, 3 * self.frame_stack)
+
+    @property
+    def control_timestep(self) -> float:
+        return self.sim.control_timestep
+
+    @property
+    def action_spec(self) -> tuple[jax.Array, jax.Array]:
+        """(low, high) bounds of an action, as dm_control's `action_spec()`."""
+        return jnp.asarray(self._ctrl_lo), jnp.asarray(self._ctrl_hi)
+
+    # ------------------------------------------------------------------ pure API
+    def reset(self, key: jax.Array) -> State:
+        """A new episode from dm_control's initial-state distribution."""
+        key, k_init = jax.random.split(key)
+        qpos, qvel, task_state, settle = self._task.initialize(k_init)
+        task_state = {**self._task.default_task_state(), **task_state}
+        data = self.sim.make_data(qpos, qvel)
+        if settle:
+            data = self.sim.sync(self.sim.physics_steps(data, settle)).replace(time=jnp.zeros(()))
+        return self._first_state(data, task_state, key)
+
+    def reset_to(self, qpos: jax.Array, qvel: jax.Array, *, key: jax.Array | None = None,
+                 **task_state: jax.Array) -> State:
+        """An episode starting from a given physics state (e.g. one taken from dm_control).
+
+        Task state that dm_control keeps in its model (reacher: `target_pos`) is passed
+        as keywords; see `task_state_keys`.
+        """
+        defaults = self._task.default_task_state()
+        unknown = set(task_state) - set(defaults)
+        if unknown:
+            raise ValueError(f"unknown task state {sorted(unknown)} for {self.task}; "
+                             f"expected a subset of {sorted(defaults)}")
+        qpos, qvel = jnp.asarray(qpos), jnp.asarray(qvel)
+        if qpos.shape[-1:] != (self.sim.mj_model.nq,) or qvel.shape[-1:] != (self.sim.mj_model.nv,):
+            raise ValueError(f"{self.task} expects qpos ({self.sim.mj_model.nq},) and qvel "
+                             f"({self.sim.mj_model.nv},), got {qpos.shape} and {qvel.shape}")
+        task_state = {**defaults, **{k: jnp.asarray(v, jnp.float32) for k, v in task_state.items()}}
+        data = self.sim.make_data(qpos, qvel)
+        return self._first_state(data, task_state, jax.random.PRNGKey(0) if key is None else key)
+
+    @property
+    def task_state_keys(self) -> tuple[str, ...]:
+        return tuple(self._task.default_task_state())
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One agent step: `action_repeat` control steps with the (clipped) action held."""
+        action = jnp.asarray(action)
+        if action.shape != (self.action_size,):
+            raise ValueError(f"{self.task} expects an action of shape ({self.action_size},), got "
+                             f"{action.shape}; use jax.vmap(env.step) for batches")
+        action = jnp.clip(action, self._ctrl_lo, self._ctrl_hi).astype(state.data.ctrl.dtype)
+        task_state = state.info["task"]
+
+        def control_step(data, _):
+            data = self._task.apply_task_state(self.sim.control_step(data, action), task_state)
+            reward, terms = self._task.reward(data)
+            return data, (reward, terms)
+
+        data, (rewards, terms) = jax.lax.scan(control_step, state.data, length=self.action_repeat)
+        reward = jnp.sum(rewards)
+        frame = self.renderer.rgb(data)
+        obs = jnp.concatenate([state.obs[..., 3:], frame], axis=-1)
+        steps = state.info["step"] + 1
+        metrics = {name: jnp.mean(value) for name, value in terms.items()}
+        metrics["episode_return"] = state.metrics["episode_return"] + reward
+        metrics["episode_length"] = state.metrics["episode_length"] + 1
+        return state.replace(
+            data=data, obs=obs, reward=reward,
+            done=self._task.terminated(data),
+            truncated=steps >= self.max_agent_steps,
+            info={**state.info, "step": steps}, metrics=metrics)
+
+    def reward(self, data: mjx.Data) -> jax.Array:
+        """The task reward of a post-step physics state (`data.ctrl` = the applied action).
+
+        Equals dm_control's `task.get_reward(physics)` for the same state.
+        """
+        return self._task.reward(data)[0]
+
+    def render(self, data: mjx.Data) -> jax.Array:
+        """The task camera's image of `data`: uint8 (H, W, 3)."""
+        return self.renderer.rgb(data)
+
+    def render_segmentation(self, data: mjx.Data) -> jax.Array:
+        """Geom id per pixel, -1 for background/sky: int32 (H, W)."""
+        return self.renderer.segmentation(data)
+
+    # ------------------------------------------------------------------ internals
+    def _first_state(self, data: mjx.Data, task_state: dict, key: jax.Array) -> State:
+        data = self._task.apply_task_state(data, task_state)
+        frame = self.renderer.rgb(data)
+        zero = jnp.zeros(())
+        metrics = {name: zero for name in self._task.reward_terms}
+        metrics.update(episode_return=zero, episode_length=jnp.zeros((), jnp.int32))
+        return State(
+            data=data, obs=jnp.tile(frame, (1, 1, self.frame_stack)), reward=zero,
+            done=jnp.array(False), truncated=jnp.array(False),
+            info={"rng": key, "step": jnp.zeros((), jnp.int32), "task": task_state},
+            metrics=metrics)
+
+
+def make(task: str, **overrides: Any) -> Env:
+    """The env for `task` (a name in `TASKS`, e.g. 'walker_walk'); keywords override `Env` defaults."""
+    if task not in REGISTRY:
+        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
+    return Env(REGISTRY[task](), **overrides)

@@ -1,0 +1,425 @@
+"""A pure-JAX ray-cast renderer of one MuJoCo camera: RGB pixels and geom segmentation.
+
+Every pixel casts one ray through its centre (as OpenGL rasterisation samples pixel
+centres) against every visible geom, analytically per primitive type. What is drawn:
+
+* the camera's pose from `data.cam_xpos/cam_xmat` (all MuJoCo camera modes, via
+  `mjx.camlight`) and its vertical field of view `cam_fovy`;
+* geoms of groups 0-2 with non-zero alpha (MuJoCo's default `mjvOption`), each in its
+  material colour, or its own rgba where that was set explicitly;
+* 2D textures on planes (the DMC floor's checker-and-grid), sampled from the model's
+  own texture data with the material's `texrepeat`;
+* the skybox's vertical gradient, read from the model's skybox texture;
+* diffuse lighting: the headlight plus every model light (directional, or spot with
+  its cutoff cone and exponent, at the light's pose, following `trackcom` lights via the body's subtree COM).
+
+Approximated: reflective materials are dimmed by (1 - reflectance) instead of
+mirroring the scene. Left out, by design (document changes in docs/DESIGN.md): shadows,
+specular highlights, haze, skybox star marks, sites and tendons (in the
+tasks here sites are hidden or sit inside geoms; ball_in_cup's 3 mm string is
+sub-pixel at 84x84), meshes and height fields (no task here uses them: building a
+renderer for a model that has visible ones raises).
+
+Static structure (which geoms, their types, colours) is read once from the
+`mujoco.MjModel` in Python; only poses come from the traced `mjx.Data`, so the
+renderer jits, vmaps and runs on CPU, GPU and TPU.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+_PLANE, _HFIELD, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = range(8)
+_DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
+_BIG = 1e10  # "no hit" distance; finite so that min/argmin stay NaN-free
+_EPS = 1e-9
+
+
+# --------------------------------------------------------------------------------------
+# Ray-primitive intersections in the primitive's local frame.
+# Each takes origins o (..., 3), unit-ish directions d (..., 3) and sizes, and returns
+# (t, n): the nearest positive hit distance (or _BIG) and the local outward normal.
+# --------------------------------------------------------------------------------------
+
+def _safe(x: jnp.ndarray) -> jnp.ndarray:
+    return jnp.where(jnp.abs(x) < _EPS, jnp.where(x < 0, -_EPS, _EPS), x)
+
+
+def _nearest_root(a, b, c):
+    """Smallest positive root of a t^2 + 2 b t + c = 0, or _BIG."""
+    disc = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    a = _safe(a)
+    t0 = (-b - sq) / a
+    t1 = (-b + sq) / a
+    t = jnp.where(t0 > _EPS, t0, jnp.where(t1 > _EPS, t1, _BIG))
+    return jnp.where(disc >= 0, t, _BIG)
+
+
+def intersect_plane(o, d, size):
+    """Plane z=0, finite where size[0:2] > 0 (MuJoCo renders planes as rectangles), front side only."""
+    t = -o[..., 2] / _safe(d[..., 2])
+    p = o + t[..., None] * d
+    hx = jnp.where(size[..., 0] > 0, size[..., 0], _BIG)
+    hy = jnp.where(size[..., 1] > 0, size[..., 1], _BIG)
+    inside = (jnp.abs(p[..., 0]) <= hx) & (jnp.abs(p[..., 1]) <= hy)
+    hit = (t > _EPS) & (o[..., 2] > 0) & inside
+    n = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), o.shape)
+    return jnp.where(hit, t, _BIG), n
+
+
+def intersect_sphere(o, d, size):
+    r = size[..., 0]
+    a = jnp.sum(d * d, -1)
+    b = jnp.sum(o * d, -1)
+    c = jnp.sum(o * o, -1) - r * r
+    t = _nearest_root(a, b, c)
+    n = (o + t[..., None] * d) / jnp.maximum(r, _EPS)[..., None]
+    return t, n
+
+
+def intersect_ellipsoid(o, d, size):
+    s = jnp.maximum(size, _EPS)
+    t, _ = intersect_sphere(o / s, d / s, jnp.ones_like(size))
+    p = o + t[..., None] * d
+    n = p / (s * s)
+    return t, n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), _EPS)
+
+
+def _intersect_tube(o, d, r, h):
+    """Open cylinder x^2 + y^2 = r^2, |z| <= h."""
+    a = d[..., 0] ** 2 + d[..., 1] ** 2
+    b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
+    c = o[..., 0] ** 2 + o[..., 1] ** 2 - r * r
+    disc = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    a_s = _safe(a)
+    t0 = (-b - sq) / a_s
+    t1 = (-b + sq) / a_s
+    z0 = o[..., 2] + t0 * d[..., 2]
+    z1 = o[..., 2] + t1 * d[..., 2]
+    ok0 = (t0 > _EPS) & (jnp.abs(z0) <= h)
+    ok1 = (t1 > _EPS) & (jnp.abs(z1) <= h)
+    t = jnp.where(ok0, t0, jnp.where(ok1, t1, _BIG))
+    t = jnp.where((disc >= 0) & (a > _EPS), t, _BIG)
+    p = o + t[..., None] * d
+    n = jnp.stack([p[..., 0], p[..., 1], jnp.zeros_like(t)], -1) / jnp.maximum(r, _EPS)[..., None]
+    return t, n
+
+
+def intersect_capsule(o, d, size):
+    r, h = size[..., 0], size[..., 1]
+    t_tube, n_tube = _intersect_tube(o, d, r, h)
+    best_t, best_n = t_tube, n_tube
+    for sign in (1.0, -1.0):
+        centre = jnp.stack([jnp.zeros_like(h), jnp.zeros_like(h), sign * h], -1)
+        t_s, n_s = intersect_sphere(o - centre, d, size)
+        closer = t_s < best_t
+        best_t = jnp.where(closer, t_s, best_t)
+        best_n = jnp.where(closer[..., None], n_s, best_n)
+    return best_t, best_n
+
+
+def intersect_cylinder(o, d, size):
+    r, h = size[..., 0], size[..., 1]
+    best_t, best_n = _intersect_tube(o, d, r, h)
+    for sign in (1.0, -1.0):
+        t_c = (sign * h - o[..., 2]) / _safe(d[..., 2])
+        p = o + t_c[..., None] * d
+        ok = (t_c > _EPS) & (p[..., 0] ** 2 + p[..., 1] ** 2 <= r * r)
+        t_c = jnp.where(ok, t_c, _BIG)
+        closer = t_c < best_t
+        n_c = jnp.broadcast_to(jnp.array([0.0, 0.0, sign]), o.shape)
+        best_t = jnp.where(closer, t_c, best_t)
+        best_n = jnp.where(closer[..., None], n_c, best_n)
+    return best_t, best_n
+
+
+def intersect_box(o, d, size):
+    """Slab method; the normal is the axis through which the ray entered."""
+    inv = 1.0 / _safe(d)
+    t1 = (-size - o) * inv
+    t2 = (size - o) * inv
+    t_near_axes = jnp.minimum(t1, t2)
+    t_near = jnp.max(t_near_axes, -1)
+    t_far = jnp.min(jnp.maximum(t1, t2), -1)
+    hit = (t_near <= t_far) & (t_far > _EPS)
+    t = jnp.where(t_near > _EPS, t_near, t_far)
+    axis = jnp.argmax(t_near_axes, -1)
+    n = jax.nn.one_hot(axis, 3) * -jnp.sign(d)
+    return jnp.where(hit, t, _BIG), n
+
+
+_INTERSECT = {
+    _PLANE: intersect_plane,
+    _SPHERE: intersect_sphere,
+    _CAPSULE: intersect_capsule,
+    _ELLIPSOID: intersect_ellipsoid,
+    _CYLINDER: intersect_cylinder,
+    _BOX: intersect_box,
+}
+
+
+# --------------------------------------------------------------------------------------
+# Static scene description.
+# --------------------------------------------------------------------------------------
+
+def _geom_rgba(m: mujoco.MjModel, i: int) -> np.ndarray:
+    """MuJoCo's rule: a material's rgba wins unless the geom set its own rgba."""
+    rgba = np.asarray(m.geom_rgba[i], np.float32)
+    mat = m.geom_matid[i]
+    if mat >= 0 and np.allclose(rgba, _DEFAULT_GEOM_RGBA):
+        rgba = np.asarray(m.mat_rgba[mat], np.float32)
+    return rgba
+
+
+def _texture_2d(m: mujoco.MjModel, mat: int) -> int:
+    """Id of the material's 2D (RGB role) texture, or -1."""
+    if mat < 0:
+        return -1
+    texid = np.atleast_1d(m.mat_texid[mat])
+    tex = int(texid[1]) if texid.size > 1 else int(texid[0])  # role 1 = mjTEXROLE_RGB
+    if tex < 0 or m.tex_type[tex] != mujoco.mjtTexture.mjTEXTURE_2D:
+        return -1
+    return tex
+
+
+def _texture_pixels(m: mujoco.MjModel, tex: int) -> np.ndarray:
+    h, w, c = int(m.tex_height[tex]), int(m.tex_width[tex]), int(m.tex_nchannel[tex])
+    adr = int(m.tex_adr[tex])
+    data = np.asarray(m.tex_data[adr: adr + h * w * c]).reshape(h, w, c)[..., :3]
+    return data.astype(np.float32) / 255.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _GeomGroup:
+    """Visible geoms of one primitive type."""
+    geom_type: int
+    ids: np.ndarray  # (G,) geom ids
+
+
+class Renderer:
+    """Renders `mjx.Data` from one camera of a model.
+
+    Args:
+      model: the compiled `mujoco.MjModel` (only static fields are read).
+      height, width: image size in pixels.
+      camera_id: the camera to render (DMC pixel RL uses camera 0; quadruped 2).
+
+    Raises:
+      ValueError: for a camera id out of range, or visible mesh/height-field geoms.
+    """
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, camera_id: int = 0):
+        if not 0 <= camera_id < model.ncam:
+            raise ValueError(f"camera_id {camera_id} out of range: the model has {model.ncam} cameras")
+        if height <= 0 or width <= 0:
+            raise ValueError(f"image size must be positive, got {height}x{width}")
+        self.height, self.width, self.camera_id = int(height), int(width), int(camera_id)
+        visible = [i for i in range(model.ngeom)
+                   if model.geom_group[i] < 3 and _geom_rgba(model, i)[3] > 0]
+        unsupported = [i for i in visible if model.geom_type[i] in (_MESH, _HFIELD)]
+        if unsupported:
+            names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) for i in unsupported]
+            raise ValueError(f"the ray-cast renderer does not draw meshes or height fields: {names}")
+        self.groups = tuple(
+            _GeomGroup(t, np.array([i for i in visible if model.geom_type[i] == t], np.int32))
+            for t in _INTERSECT if any(model.geom_type[i] == t for i in visible))
+        self.geom_order = np.concatenate([g.ids for g in self.groups]) if self.groups else np.zeros(0, np.int32)
+        self.geom_size = jnp.asarray(model.geom_size, jnp.float32)
+        self.geom_rgb = jnp.asarray(np.stack([_geom_rgba(model, i)[:3] for i in range(model.ngeom)]))
+
+        # 2D textures: one stacked table, indexed per geom (at most a few textures per model).
+        tex_of_geom = [_texture_2d(model, int(model.geom_matid[i])) for i in range(model.ngeom)]
+        textures = sorted({t for t in tex_of_geom if t >= 0})
+        if textures:
+            th = max(int(model.tex_height[t]) for t in textures)
+            tw = max(int(model.tex_width[t]) for t in textures)
+            table = np.zeros((len(textures), th, tw, 3), np.float32)
+            for k, t in enumerate(textures):
+                px = _texture_pixels(model, t)
+                table[k, :px.shape[0], :px.shape[1]] = px
+            self.tex_table = jnp.asarray(table)
+            self.tex_shape = jnp.asarray([[model.tex_height[t], model.tex_width[t]] for t in textures], jnp.int32)
+        else:
+            self.tex_table = jnp.zeros((1, 1, 1, 3))
+            self.tex_shape = jnp.ones((1, 2), jnp.int32)
+        self.geom_tex = jnp.asarray([textures.index(t) if t >= 0 else -1 for t in tex_of_geom], jnp.int32)
+        repeat = np.ones((model.ngeom, 2), np.float32)
+        for i in range(model.ngeom):
+            mat = model.geom_matid[i]
+            if tex_of_geom[i] >= 0:
+                rep = np.asarray(model.mat_texrepeat[mat], np.float32)
+                # texuniform: repeats per unit length; else per whole object (2*half-size).
+                repeat[i] = rep if model.mat_texuniform[mat] else rep / np.maximum(2 * model.geom_size[i, :2], _EPS)
+        self.geom_texrepeat = jnp.asarray(repeat)
+
+        # Skybox: MuJoCo's builtin gradient cube (faces +X,-X,+Y,-Y,+Z,-Z; +Y is up in the
+        # texture). Keep the vertical profile of a side face and the up/down face centres.
+        profile = np.zeros((2, 3), np.float32)
+        zenith, nadir = np.zeros(3, np.float32), np.zeros(3, np.float32)
+        for t in range(model.ntex):
+            if model.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_SKYBOX:
+                px = _texture_pixels(model, t)
+                face = px.shape[1]
+                faces = px.reshape(-1, face, face, 3)
+                if faces.shape[0] == 6:
+                    profile = np.median(faces[0], axis=1)  # (face, 3), top row first
+                    c = face // 2
+                    zenith, nadir = faces[2, c, c], faces[3, c, c]
+                break
+        self.sky_profile = jnp.asarray(profile)
+        self.sky_zenith, self.sky_nadir = jnp.asarray(zenith), jnp.asarray(nadir)
+        # Reflective materials (the DMC floor) mirror the dark scene; dim them by (1 - reflectance).
+        reflect = np.zeros(model.ngeom, np.float32)
+        for i in range(model.ngeom):
+            if model.geom_matid[i] >= 0:
+                reflect[i] = model.mat_reflectance[model.geom_matid[i]]
+        self.geom_dim = jnp.asarray(1.0 - reflect)
+
+        # Lights and the headlight.
+        self.light_body = np.asarray(model.light_bodyid, np.int32)
+        self.light_mode = np.asarray(model.light_mode, np.int32)
+        self.light_pos = jnp.asarray(model.light_pos, jnp.float32)
+        self.light_dir = jnp.asarray(model.light_dir, jnp.float32)
+        self.light_poscom0 = jnp.asarray(model.light_poscom0, jnp.float32)
+        self.light_pos0 = jnp.asarray(model.light_pos0, jnp.float32)
+        if hasattr(model, "light_type"):
+            directional = np.asarray(model.light_type) == int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+        else:  # older MuJoCo
+            directional = np.asarray(model.light_directional, bool)
+        self.light_directional = jnp.asarray(directional)
+        self.light_diffuse = jnp.asarray(model.light_diffuse, jnp.float32)
+        self.light_ambient = jnp.asarray(model.light_ambient, jnp.float32)
+        self.light_active = jnp.asarray(model.light_active, bool)
+        self.light_cos_cutoff = jnp.asarray(np.cos(np.deg2rad(model.light_cutoff)), jnp.float32)
+        self.light_exponent = jnp.asarray(model.light_exponent, jnp.float32)
+        head = model.vis.headlight
+        self.head_ambient = jnp.asarray(head.ambient, jnp.float32) * float(bool(head.active))
+        self.head_diffuse = jnp.asarray(head.diffuse, jnp.float32) * float(bool(head.active))
+        self.tan_half_fovy = float(np.tan(np.deg2rad(model.cam_fovy[camera_id]) / 2))
+
+    # ---------------------------------------------------------------- camera rays
+    def rays(self, data) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """World-frame ray origins (3,) and unit directions (H*W, 3), row-major from the top."""
+        pos = data.cam_xpos[self.camera_id]
+        mat = data.cam_xmat[self.camera_id].reshape(3, 3)
+        aspect = self.width / self.height
+        jj = (jnp.arange(self.width) + 0.5) / self.width * 2 - 1
+        ii = 1 - (jnp.arange(self.height) + 0.5) / self.height * 2
+        x = jnp.broadcast_to(jj[None, :] * self.tan_half_fovy * aspect, (self.height, self.width))
+        y = jnp.broadcast_to(ii[:, None] * self.tan_half_fovy, (self.height, self.width))
+        local = jnp.stack([x, y, -jnp.ones_like(x)], -1).reshape(-1, 3)
+        direction = local @ mat.T  # camera axes are the columns of cam_xmat
+        return pos, direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
+
+    # ---------------------------------------------------------------- ray casting
+    def cast(self, data) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        """Nearest hit per pixel: distance (P,), geom id or -1 (P,), world normal (P,3), rays (P,3)."""
+        origin, direction = self.rays(data)
+        n_pix = direction.shape[0]
+        best_t = jnp.full((n_pix,), _BIG)
+        best_id = jnp.full((n_pix,), -1, jnp.int32)
+        best_n = jnp.zeros((n_pix, 3))
+        for group in self.groups:
+            ids = group.ids
+            pos = data.geom_xpos[ids]                       # (G, 3)
+            mat = data.geom_xmat[ids].reshape(-1, 3, 3)     # (G, 3, 3)
+            # World -> local: v_local = R^T v.
+            o_local = jnp.einsum("gji,gj->gi", mat, origin[None] - pos)             # (G, 3)
+            d_local = jnp.einsum("gji,pj->pgi", mat, direction)                     # (P, G, 3)
+            o_local = jnp.broadcast_to(o_local[None], d_local.shape)
+            size = jnp.broadcast_to(self.geom_size[ids][None], d_local.shape)
+            t, n_local = _INTERSECT[group.geom_type](o_local, d_local, size)        # (P, G)
+            n_world = jnp.einsum("gij,pgj->pgi", mat, n_local)
+            k = jnp.argmin(t, axis=1)
+            t_k = jnp.take_along_axis(t, k[:, None], 1)[:, 0]
+            n_k = jnp.take_along_axis(n_world, k[:, None, None], 1)[:, 0]
+            closer = t_k < best_t
+            best_t = jnp.where(closer, t_k, best_t)
+            best_id = jnp.where(closer, jnp.asarray(ids)[k], best_id)
+            best_n = jnp.where(closer[:, None], n_k, best_n)
+        best_id = jnp.where(best_t < _BIG, best_id, -1)
+        return best_t, best_id, best_n, direction
+
+    def segmentation(self, data) -> jnp.ndarray:
+        """Geom id per pixel, -1 for the sky/background: int32 (H, W)."""
+        _, ids, _, _ = self.cast(data)
+        return ids.reshape(self.height, self.width)
+
+    # ---------------------------------------------------------------- shading
+    def _light_frames(self, data) -> tuple[jnp.ndarray, jnp.ndarray]:
+        body = self.light_body
+        xpos, xmat = data.xpos[body], data.xmat[body].reshape(-1, 3, 3)
+        pos = xpos + jnp.einsum("lij,lj->li", xmat, self.light_pos)
+        direction = jnp.einsum("lij,lj->li", xmat, self.light_dir)
+        # TRACK / TRACKCOM lights keep their initial orientation and follow the body / subtree COM.
+        track = self.light_mode == int(mujoco.mjtCamLight.mjCAMLIGHT_TRACK)
+        trackcom = self.light_mode == int(mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)
+        pos = jnp.where(track[:, None], xpos + self.light_pos0, pos)
+        pos = jnp.where(trackcom[:, None], data.subtree_com[body] + self.light_poscom0, pos)
+        direction = jnp.where((track | trackcom)[:, None], self.light_dir, direction)
+        return pos, direction / jnp.maximum(jnp.linalg.norm(direction, axis=-1, keepdims=True), _EPS)
+
+    def rgb(self, data) -> jnp.ndarray:
+        """The camera image: uint8 (H, W, 3)."""
+        t, ids, normal, direction = self.cast(data)
+        hit = ids >= 0
+        safe_ids = jnp.maximum(ids, 0)
+        origin = data.cam_xpos[self.camera_id]
+        point = origin + t[:, None] * direction
+        normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), _EPS)
+        # Two-sided lighting, as MuJoCo's renderer: face the normal towards the camera.
+        normal = jnp.where(jnp.sum(normal * direction, -1, keepdims=True) > 0, -normal, normal)
+
+        base = self.geom_rgb[safe_ids]
+        base = jnp.where((self.geom_tex[safe_ids] >= 0)[:, None], self._texture(data, safe_ids, point), base)
+
+        light_pos, light_dir = self._light_frames(data)
+        to_light = jnp.where(self.light_directional[None, :, None], -light_dir[None],
+                             light_pos[None] - point[:, None])  # (P, L, 3)
+        to_light = to_light / jnp.maximum(jnp.linalg.norm(to_light, axis=-1, keepdims=True), _EPS)
+        lambert = jnp.maximum(jnp.einsum("pli,pi->pl", to_light, normal), 0.0) * self.light_active
+        # Spot lights: OpenGL's cone (cutoff angle) and fall-off exponent.
+        cos_angle = jnp.einsum("pli,li->pl", -to_light, light_dir)
+        spot = jnp.where(cos_angle >= self.light_cos_cutoff,
+                         jnp.maximum(cos_angle, 0.0) ** self.light_exponent, 0.0)
+        lambert = lambert * jnp.where(self.light_directional, 1.0, spot)
+        diffuse = lambert @ self.light_diffuse                                    # (P, 3)
+        head = jnp.maximum(-jnp.sum(normal * direction, -1, keepdims=True), 0.0) * self.head_diffuse
+        ambient = self.head_ambient + jnp.sum(self.light_ambient * self.light_active[:, None], 0)
+        lit = base * (ambient + diffuse + head) * self.geom_dim[safe_ids][:, None]
+
+        sky = self._sky(direction)
+        colour = jnp.where(hit[:, None], lit, sky)
+        image = jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
+        return image.reshape(self.height, self.width, 3)
+
+    def _sky(self, direction) -> jnp.ndarray:
+        """Skybox colour along each ray: side-face profile by elevation, up/down faces beyond 45 deg."""
+        horizontal = jnp.maximum(jnp.linalg.norm(direction[:, :2], axis=-1), _EPS)
+        slope = direction[:, 2] / horizontal          # tan(elevation): height on a side face
+        rows = self.sky_profile.shape[0]
+        row = jnp.clip(((1 - jnp.clip(slope, -1, 1)) / 2 * (rows - 1)).astype(jnp.int32), 0, rows - 1)
+        side = self.sky_profile[row]
+        # On the up/down faces, blend from the face edge to its centre as the ray steepens.
+        steep = jnp.clip(1 - 1 / jnp.maximum(jnp.abs(slope), 1.0), 0, 1)[:, None]
+        pole = jnp.where((slope > 0)[:, None], self.sky_zenith, self.sky_nadir)
+        return jnp.where((jnp.abs(slope) > 1)[:, None], (1 - steep) * side + steep * pole, side)
+
+    def _texture(self, data, ids, point) -> jnp.ndarray:
+        """Colour of 2D-textured geoms at the hit points (planes: local xy coordinates)."""
+        pos = data.geom_xpos[ids]
+        mat = data.geom_xmat[ids].reshape(-1, 3, 3)
+        local = jnp.einsum("pji,pj->pi", mat, point - pos)
+        uv = local[:, :2] * self.geom_texrepeat[ids]
+        uv = uv - jnp.floor(uv)
+        tex = jnp.maximum(self.geom_tex[ids], 0)
+        hw = self.tex_shape[tex]
+        col = jnp.clip((uv[:, 0] * hw[:, 1]).astype(jnp.int32), 0, hw[:, 1] - 1)
+        row = jnp.clip(((1 - uv[:, 1]) * hw[:, 0]).astype(jnp.int32), 0, hw[:, 0] - 1)
+        return self.tex_table[tex, row, col]
