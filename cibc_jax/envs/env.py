@@ -37,7 +37,8 @@ class Env:
 
     def __init__(self, task: Task, *, height: int = 84, width: int = 84, frame_stack: int = 3,
                  action_repeat: int | None = None, episode_length: int = EPISODE_CONTROL_STEPS,
-                 camera_id: int | None = None, iterations: int = 4, ls_iterations: int = 8):
+                 camera_id: int | None = None, iterations: int | None = None,
+                 ls_iterations: int | None = None):
         if frame_stack < 1:
             raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
         self._task = task
@@ -52,7 +53,8 @@ class Env:
         self.frame_stack = int(frame_stack)
         model = load_dm_control_model(task.domain)
         task.adjust_model(model)
-        adjust_for_mjx(model, iterations, ls_iterations)
+        adjust_for_mjx(model, iterations or task.solver_iterations,
+                       ls_iterations or task.solver_ls_iterations)
         self.sim = Simulator(model, task.control_timestep)
         task.bind(self.sim)
         self.renderer = Renderer(model, height, width, task.camera_id if camera_id is None else camera_id)
@@ -98,18 +100,31 @@ class Env:
         Task state that dm_control keeps in its model (reacher: `target_pos`) is passed
         as keywords; see `task_state_keys`.
         """
+        data, full_task_state = self._data_and_task_state(qpos, qvel, None, task_state)
+        return self._first_state(data, full_task_state, jax.random.PRNGKey(0) if key is None else key)
+
+    def data_from_state(self, qpos: jax.Array, qvel: jax.Array, ctrl: jax.Array | None = None,
+                        **task_state: jax.Array) -> mjx.Data:
+        """Physics data at (qpos, qvel[, ctrl]) with every derived quantity computed, as
+        dm_control's physics holds it after a step; task state as in `reset_to`."""
+        return self._data_and_task_state(qpos, qvel, ctrl, task_state)[0]
+
+    def _data_and_task_state(self, qpos, qvel, ctrl, task_state):
         defaults = self._task.default_task_state()
         unknown = set(task_state) - set(defaults)
         if unknown:
             raise ValueError(f"unknown task state {sorted(unknown)} for {self.task}; "
                              f"expected a subset of {sorted(defaults)}")
         qpos, qvel = jnp.asarray(qpos), jnp.asarray(qvel)
-        if qpos.shape[-1:] != (self.sim.mj_model.nq,) or qvel.shape[-1:] != (self.sim.mj_model.nv,):
-            raise ValueError(f"{self.task} expects qpos ({self.sim.mj_model.nq},) and qvel "
-                             f"({self.sim.mj_model.nv},), got {qpos.shape} and {qvel.shape}")
+        nq, nv = self.sim.mj_model.nq, self.sim.mj_model.nv
+        if qpos.shape != (nq,) or qvel.shape != (nv,):
+            raise ValueError(f"{self.task} expects qpos ({nq},) and qvel ({nv},), "
+                             f"got {qpos.shape} and {qvel.shape}")
         task_state = {**defaults, **{k: jnp.asarray(v, jnp.float32) for k, v in task_state.items()}}
         data = self.sim.make_data(qpos, qvel)
-        return self._first_state(data, task_state, jax.random.PRNGKey(0) if key is None else key)
+        if ctrl is not None:
+            data = data.replace(ctrl=jnp.asarray(ctrl, data.ctrl.dtype).reshape(data.ctrl.shape))
+        return self._task.apply_task_state(data, task_state), task_state
 
     @property
     def task_state_keys(self) -> tuple[str, ...]:

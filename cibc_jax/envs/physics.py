@@ -19,7 +19,7 @@ from mujoco import mjx
 MJX_ADJUSTMENTS = {
     "energy flag off": "MJX does not implement mjENBL_ENERGY (cartpole enables it); it only "
                        "fills data.energy, which no DMC task reads, so dynamics are unchanged.",
-    "solver iterations": "iterations/ls_iterations default to 4/8 instead of dm_control's 100/50: "
+    "solver iterations": "iterations/ls_iterations default to 4/8 (walker: 8/8) instead of dm_control's 100/50: "
                          "in float32 the solver never reaches dm_control's 1e-8 tolerance, so every "
                          "step would run all iterations (46 ms vs 12 ms per walker control step on an "
                          "H100); the parity tests bound the one-step qpos error at these values.",

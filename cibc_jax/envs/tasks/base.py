@@ -26,6 +26,10 @@ class Task:
     action_repeat: int = 4          # CURL / PlaNet protocol
     camera_id: int = 0              # the camera DMC pixel RL renders
     reward_terms: tuple[str, ...] = ()
+    # MJX solver budget (dm_control: 100/50). Enough Newton iterations for float32 to
+    # converge on this domain's contacts; tests/test_parity.py bounds the one-step error.
+    solver_iterations: int = 4
+    solver_ls_iterations: int = 8
 
     @property
     def task_name(self) -> str:

@@ -16,6 +16,9 @@ class Walker(Task):
     control_timestep = 0.025
     action_repeat = 2
     reward_terms = ("standing", "upright", "move")
+    # At 4 iterations MuJoCo's Newton solver leaves up to 1.5e-2 qpos error after one
+    # control step in falling/impact states; from 6 on it converges (error ~1e-15).
+    solver_iterations = 8
 
     def __init__(self, name: str):
         self.name = name

@@ -1,0 +1,189 @@
+"""The env API: jit/vmap, determinism, retracing, action handling, rewards, truncation, auto-reset."""
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cibc_jax import envs
+from conftest import cached_env
+
+H = W = 32
+TASK = "cartpole_balance"  # the cheapest task to compile; action_repeat 8
+
+
+@pytest.fixture(scope="module")
+def env():
+    return cached_env(TASK, height=H, width=W)
+
+
+@pytest.fixture(scope="module")
+def short_env():
+    # 4 agent steps per episode, to reach the time limit and auto-reset quickly.
+    return cached_env(TASK, height=H, width=W, episode_length=32)
+
+
+@pytest.fixture(scope="module")
+def jit_reset(env):
+    return jax.jit(env.reset)
+
+
+@pytest.fixture(scope="module")
+def jit_step(env):
+    return jax.jit(env.step)
+
+
+def test_properties(env):
+    assert env.task == TASK
+    assert env.action_size == 1
+    assert env.observation_shape == (H, W, 9)
+    assert env.control_timestep == pytest.approx(0.01)
+    assert env.action_repeat == 8 and env.max_agent_steps == 125
+    assert envs.TASKS[:3] == ("walker_stand", "walker_walk", "walker_run")
+
+
+def test_default_action_repeats():
+    expected = {"cartpole": 8, "finger": 2, "walker": 2, "cheetah": 4, "reacher": 4, "ball_in_cup": 4}
+    from cibc_jax.envs.tasks import REGISTRY
+    for name, factory in REGISTRY.items():
+        assert factory().action_repeat == expected[factory().domain], name
+
+
+def test_reset_shapes_and_dtypes(env, jit_reset):
+    state = jit_reset(jax.random.PRNGKey(0))
+    chex.assert_shape(state.obs, (H, W, 9))
+    assert state.obs.dtype == jnp.uint8
+    chex.assert_shape([state.reward, state.done, state.truncated], [(), (), ()])
+    # The first observation is the first frame, stacked.
+    np.testing.assert_array_equal(state.obs[..., :3], state.obs[..., 6:])
+    assert set(state.metrics) >= {"episode_return", "episode_length", "upright", "centered"}
+
+
+def test_same_key_same_observation(jit_reset, jit_step, env):
+    a = jit_reset(jax.random.PRNGKey(3))
+    b = jit_reset(jax.random.PRNGKey(3))
+    c = jit_reset(jax.random.PRNGKey(4))
+    chex.assert_trees_all_equal(a.obs, b.obs)
+    chex.assert_trees_all_equal(a.data.qpos, b.data.qpos)
+    assert not np.array_equal(np.asarray(a.data.qpos), np.asarray(c.data.qpos))
+    action = jnp.array([0.3])
+    chex.assert_trees_all_equal(jit_step(a, action).obs, jit_step(b, action).obs)
+
+
+def test_vmap_reset_and_step(env):
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    states = jax.jit(jax.vmap(env.reset))(keys)
+    chex.assert_shape(states.obs, (3, H, W, 9))
+    stepped = jax.jit(jax.vmap(env.step))(states, jnp.zeros((3, 1)))
+    chex.assert_shape([stepped.obs, stepped.reward], [(3, H, W, 9), (3,)])
+    # Independent initial states per key.
+    assert len({tuple(np.asarray(q).round(6)) for q in states.data.qpos}) == 3
+
+
+def test_step_does_not_retrace(env):
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(state, action):
+        return env.step(state, action)
+
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    for i in range(4):
+        state = step(state, jnp.array([0.1 * i]))
+    assert int(state.info["step"]) == 4
+
+
+def test_reward_is_summed_over_action_repeats(env, jit_reset, jit_step):
+    state = jit_reset(jax.random.PRNGKey(5))
+    action = jnp.array([0.7])
+    stepped = jit_step(state, action)
+
+    @jax.jit
+    def by_hand(data):
+        def control_step(d, _):
+            d = env.sim.control_step(d, action)
+            return d, env.reward(d)
+        data, rewards = jax.lax.scan(control_step, data, length=env.action_repeat)
+        return jnp.sum(rewards), data, env.render(data)
+
+    total, data, frame = by_hand(state.data)
+    np.testing.assert_allclose(stepped.reward, total, rtol=1e-6)
+    np.testing.assert_allclose(stepped.data.qpos, data.qpos, atol=1e-6)
+    assert float(stepped.metrics["episode_return"]) == pytest.approx(float(total), rel=1e-6)
+    assert int(stepped.metrics["episode_length"]) == 1
+    # The newest frame is the render of the post-step state.
+    np.testing.assert_array_equal(stepped.obs[..., -3:], frame)
+    np.testing.assert_array_equal(stepped.obs[..., :6], state.obs[..., 3:])
+
+
+def test_actions_are_clipped_to_the_spec(jit_reset, jit_step, env):
+    low, high = env.action_spec
+    np.testing.assert_array_equal(low, [-1.0]) and np.testing.assert_array_equal(high, [1.0])
+    state = jit_reset(jax.random.PRNGKey(2))
+    clipped = jit_step(state, jnp.array([5.0]))
+    at_bound = jit_step(state, jnp.array([1.0]))
+    chex.assert_trees_all_close(clipped.data.qpos, at_bound.data.qpos)
+    assert float(clipped.data.ctrl[0]) == 1.0
+
+
+def test_wrong_action_shape_is_a_clear_error(env, jit_reset):
+    state = jit_reset(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"expects an action of shape \(1,\)"):
+        jax.jit(env.step)(state, jnp.zeros(3))
+
+
+def test_unknown_task_lists_valid_tasks():
+    with pytest.raises(ValueError, match="walker_walk") as err:
+        envs.make("walker_fly")
+    assert "unknown task 'walker_fly'" in str(err.value)
+
+
+def test_bad_task_state_and_shapes_are_clear_errors(env):
+    with pytest.raises(ValueError, match="unknown task state"):
+        env.reset_to(jnp.zeros(2), jnp.zeros(2), target_pos=jnp.zeros(3))
+    with pytest.raises(ValueError, match=r"expects qpos \(2,\)"):
+        env.reset_to(jnp.zeros(5), jnp.zeros(2))
+
+
+def test_truncation_at_the_time_limit_not_termination(env, jit_reset):
+    """1000 control steps = 125 agent steps at action repeat 8: truncated exactly then."""
+    @jax.jit
+    def rollout(state):
+        def body(s, _):
+            s = env.step(s, jnp.zeros(1))
+            return s, (s.truncated, s.done)
+        return jax.lax.scan(body, state, length=env.max_agent_steps)
+
+    final, (truncated, done) = rollout(jit_reset(jax.random.PRNGKey(0)))
+    truncated, done = np.asarray(truncated), np.asarray(done)
+    assert not truncated[:-1].any() and truncated[-1]
+    assert not done.any()
+    assert int(final.info["step"]) * env.action_repeat == envs.EPISODE_CONTROL_STEPS
+    # A DMC return is bounded by the number of control steps.
+    assert 0 < float(final.metrics["episode_return"]) <= envs.EPISODE_CONTROL_STEPS
+
+
+def test_auto_reset_leaks_no_frames(short_env):
+    batched = envs.VmapAutoReset(short_env, num_envs=2)
+    state = jax.jit(batched.reset)(jax.random.PRNGKey(7))
+    step = jax.jit(batched.step)
+    actions = jnp.full((2, 1), 0.8)
+    for _ in range(short_env.max_agent_steps - 1):
+        state = step(state, actions)
+        assert not np.asarray(state.truncated).any()
+    before = state
+    state = step(state, actions)  # the time limit ends both episodes here
+    assert np.asarray(state.truncated).all()
+    # The new episode's stack is one fresh frame repeated: no frame of the old episode.
+    np.testing.assert_array_equal(state.obs[..., :3], state.obs[..., 3:6])
+    np.testing.assert_array_equal(state.obs[..., :3], state.obs[..., 6:])
+    # ... and it is exactly a fresh reset from the env's key.
+    fresh = jax.jit(jax.vmap(short_env.reset))(jax.vmap(jax.random.split)(before.info["rng"])[:, 1])
+    np.testing.assert_array_equal(state.obs, fresh.obs)
+    assert np.asarray(state.info["step"]).tolist() == [0, 0]
+    assert np.asarray(state.metrics["episode_return"]).tolist() == [0.0, 0.0]
+    # The ended episode's last observation and return are kept for replay and logging.
+    np.testing.assert_array_equal(state.info["terminal_obs"][..., :6], before.obs[..., 3:])
+    assert (np.asarray(state.info["terminal_return"]) > 0).all()
+    # The next step continues the new episode.
+    state = step(state, actions)
+    assert not np.asarray(state.truncated).any() and np.asarray(state.info["step"]).tolist() == [1, 1]

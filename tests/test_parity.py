@@ -1,0 +1,189 @@
+"""Parity with dm_control itself, for every task: rewards, one-step dynamics, pixels, resets.
+
+dm_control runs its own physics (MuJoCo C, default solver settings) and its own
+OpenGL renderer (OSMesa); our env runs MJX with its adjusted solver and the ray-cast
+renderer. States come from dm_control rollouts with uniformly random actions.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from dm_control import suite
+
+from cibc_jax import envs
+from conftest import cached_env
+
+pytestmark = pytest.mark.slow
+
+N_STATES = 60        # reward parity: >= 50 states per task
+N_DYNAMICS = 24      # dynamics parity: one control step from this many states
+PIXEL_STEPS = (0, 9, 19, 29, 44)  # segmentation parity states (two episodes)
+N_RESETS = 256
+SEG_SIZE = 84
+
+
+def _split(task: str) -> tuple[str, str]:
+    domain, name = task.rsplit("_", 1)
+    return domain, name
+
+
+@functools.lru_cache(maxsize=None)
+def dm_rollout(task: str):
+    """States, actions and rewards of dm_control rollouts with random actions."""
+    domain, name = _split(task)
+    env = suite.load(domain, name, task_kwargs={"random": 0})
+    spec = env.action_spec()
+    rng = np.random.default_rng(0)
+    physics = env.physics
+    rec = {k: [] for k in ("qpos", "qvel", "ctrl", "reward", "target", "seg")}
+    env.reset()
+    steps_per_episode = N_STATES // 2
+    for i in range(N_STATES + 1):
+        if i == steps_per_episode:
+            env.reset()
+        action = rng.uniform(spec.minimum, spec.maximum).astype(np.float64)
+        ts = env.step(action)
+        if i == N_STATES:
+            break
+        rec["qpos"].append(physics.data.qpos.copy())
+        rec["qvel"].append(physics.data.qvel.copy())
+        rec["ctrl"].append(physics.data.ctrl.copy())
+        rec["reward"].append(float(ts.reward))
+        target = physics.named.model.geom_pos["target"].copy() if domain == "reacher" else np.zeros(3)
+        rec["target"].append(target)
+        if i in PIXEL_STEPS:
+            seg = physics.render(SEG_SIZE, SEG_SIZE, camera_id=0, segmentation=True)
+            ids = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+            rec["seg"].append((i, ids))
+    out = {k: np.asarray(v) for k, v in rec.items() if k != "seg"}
+    out["seg"] = rec["seg"]
+    out["control_timestep"] = env.control_timestep()
+
+    # One-step dynamics from recorded states, stepped by dm_control from exactly that state.
+    starts, actions, nexts = [], [], []
+    n_sub = int(round(env.control_timestep() / physics.model.opt.timestep))
+    for j in range(N_DYNAMICS):
+        k = (j * N_STATES) // N_DYNAMICS
+        physics.data.qpos[:] = out["qpos"][k]
+        physics.data.qvel[:] = out["qvel"][k]
+        physics.forward()
+        a = rng.uniform(spec.minimum, spec.maximum)
+        physics.set_control(a)
+        physics.step(n_sub)
+        starts.append(k), actions.append(a), nexts.append(physics.data.qpos.copy())
+    out["dyn_start"], out["dyn_action"], out["dyn_next"] = np.asarray(starts), np.asarray(actions), np.asarray(nexts)
+
+    # Initial-state distribution.
+    resets = []
+    targets = []
+    for _ in range(N_RESETS):
+        env.reset()
+        resets.append(physics.data.qpos.copy())
+        if domain == "reacher":
+            targets.append(physics.named.model.geom_pos["target", :2].copy())
+    out["reset_qpos"] = np.asarray(resets)
+    out["reset_target"] = np.asarray(targets)
+    return out
+
+
+def ours(task: str):
+    return cached_env(task)
+
+
+def _task_state(task, target):
+    return {"target_pos": jnp.asarray(target)} if task.startswith("reacher") else {}
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_control_timestep_matches(task):
+    assert ours(task).control_timestep == pytest.approx(dm_rollout(task)["control_timestep"])
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_reward_parity(task):
+    env, ref = ours(task), dm_rollout(task)
+
+    @jax.jit
+    @jax.vmap
+    def reward(qpos, qvel, ctrl, target):
+        return env.reward(env.data_from_state(qpos, qvel, ctrl, **_task_state(task, target)))
+
+    got = np.asarray(reward(*(jnp.asarray(ref[k], jnp.float32) for k in ("qpos", "qvel", "ctrl", "target"))))
+    assert len(got) >= 50
+    np.testing.assert_allclose(got, ref["reward"], atol=1e-4)
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_dynamics_parity(task):
+    env, ref = ours(task), dm_rollout(task)
+
+    @jax.jit
+    @jax.vmap
+    def step(qpos, qvel, action):
+        data = env.data_from_state(qpos, qvel)
+        return env.sim.control_step(data, action).qpos
+
+    k = ref["dyn_start"]
+    got = np.asarray(step(jnp.asarray(ref["qpos"][k], jnp.float32), jnp.asarray(ref["qvel"][k], jnp.float32),
+                          jnp.asarray(ref["dyn_action"], jnp.float32)))
+    err = np.abs(got - ref["dyn_next"]).max()
+    assert err <= 1e-4, f"{task}: max |dqpos| = {err:.2e}"
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_segmentation_parity(task):
+    env, ref = ours(task), dm_rollout(task)
+    assert env.renderer.height == SEG_SIZE
+
+    @jax.jit
+    def segment(qpos, qvel, target):
+        return env.render_segmentation(env.data_from_state(qpos, qvel, **_task_state(task, target)))
+
+    for i, expected in ref["seg"]:
+        got = np.asarray(segment(jnp.asarray(ref["qpos"][i], jnp.float32), jnp.asarray(ref["qvel"][i], jnp.float32),
+                                 jnp.asarray(ref["target"][i], jnp.float32)))
+        agreement = (got == expected).mean()
+        assert agreement >= 0.95, f"{task} state {i}: {agreement:.3f} of pixels agree"
+        # Not a trivial pass: the scene shows some of the body, not only floor and sky.
+        assert np.isin(expected, np.arange(1, env.sim.mj_model.ngeom)).any()
+
+
+def _assert_same_distribution(ours_samples, ref_samples, what):
+    n = len(ref_samples)
+    m_o, m_r = ours_samples.mean(0), ref_samples.mean(0)
+    s_o, s_r = ours_samples.std(0), ref_samples.std(0)
+    # ~5 standard errors; constant coordinates must agree to float32 precision.
+    mean_tol = 5 * np.sqrt((s_o**2 + s_r**2) / n) + 1e-5
+    std_tol = 5 * np.sqrt((s_o**2 + s_r**2) / (2 * n)) + 1e-5
+    assert (np.abs(m_o - m_r) <= mean_tol).all(), f"{what} means differ: {m_o} vs {m_r}"
+    assert (np.abs(s_o - s_r) <= std_tol).all(), f"{what} stds differ: {s_o} vs {s_r}"
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_reset_distribution_parity(task):
+    env, ref = ours(task), dm_rollout(task)
+
+    @jax.jit
+    def initial(keys):
+        states = jax.vmap(env.reset)(keys)
+        return states.data.qpos, states.info["task"]
+
+    qpos, task_state = initial(jax.random.split(jax.random.PRNGKey(42), N_RESETS))
+    qpos = np.asarray(qpos, np.float64)
+    ref_qpos = ref["reset_qpos"]
+    if any(np.logical_and(env.sim.mj_model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE, env.sim.mj_model.jnt_limited == 0)):
+        # Unlimited hinges are uniform on [-pi, pi]: compare the angle through sin/cos.
+        hinge = [j for j in range(env.sim.mj_model.njnt)
+                 if env.sim.mj_model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and not env.sim.mj_model.jnt_limited[j]]
+        adr = env.sim.mj_model.jnt_qposadr[hinge]
+        qpos = np.concatenate([qpos, np.sin(qpos[:, adr]), np.cos(qpos[:, adr])], 1)
+        ref_qpos = np.concatenate([ref_qpos, np.sin(ref_qpos[:, adr]), np.cos(ref_qpos[:, adr])], 1)
+    _assert_same_distribution(qpos, ref_qpos, f"{task} initial qpos")
+    if task.startswith("reacher"):
+        _assert_same_distribution(np.asarray(task_state["target_pos"])[:, :2], ref["reset_target"],
+                                  "reacher target")
