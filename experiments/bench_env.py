@@ -1,0 +1,108 @@
+"""Env throughput: agent steps/s, physics only and physics+render, over batch sizes.
+
+    python experiments/bench_env.py [--tasks walker_walk cheetah_run] [--envs 1 16 256 1024]
+                                    [--steps 20] [--iterations N] [--command-buffer]
+
+Each timing is one jitted `lax.scan` over `--steps` agent steps of `vmap`-ed envs
+(warmed up first, median of `--repeats` runs), so no host round trips are timed.
+"physics" runs the env's action-repeated control steps without rendering; "render"
+is the full `Env.step` (physics, 84x84 render, frame stack). Prints a table and
+writes JSON (default bench_results/bench_env.json).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=["walker_walk", "cheetah_run"])
+    p.add_argument("--envs", nargs="+", type=int, default=[1, 16, 256, 1024])
+    p.add_argument("--steps", type=int, default=20, help="agent steps per timed scan")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--size", type=int, default=84, help="image height and width")
+    p.add_argument("--iterations", type=int, default=None, help="MJX solver iterations (task default)")
+    p.add_argument("--ls-iterations", type=int, default=None)
+    p.add_argument("--modes", nargs="+", default=["physics", "render"], choices=["physics", "render"])
+    p.add_argument("--command-buffer", action="store_true",
+                   help="XLA_FLAGS --xla_gpu_enable_command_buffer incl. WHILE/CONDITIONAL")
+    p.add_argument("--out", default="bench_results/bench_env.json")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    if args.command_buffer:  # must be set before jax initialises its backend
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_enable_command_buffer="
+                                   "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL").strip()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from cibc_jax import envs
+
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}", flush=True)
+    rows = []
+
+    def save():
+        result = dict(device=f"{device.platform} {device.device_kind}", jax=jax.__version__,
+                      xla_flags=os.environ.get("XLA_FLAGS", ""), size=args.size, steps=args.steps,
+                      rows=rows, date=time.strftime("%Y-%m-%d"))
+        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+
+    for task in args.tasks:
+        env = envs.make(task, height=args.size, width=args.size, iterations=args.iterations,
+                        ls_iterations=args.ls_iterations)
+
+        def physics_step(state, action):
+            def control(data, _):
+                return env.sim.control_step(data, action), None
+            data, _ = jax.lax.scan(control, state.data, length=env.action_repeat)
+            return state.replace(data=data)
+
+        for n in args.envs:
+            states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+            for mode in args.modes:
+                step = jax.vmap(physics_step if mode == "physics" else env.step)
+
+                @jax.jit
+                def rollout(s, key):
+                    def body(carry, k):
+                        a = jax.random.uniform(k, (n, env.action_size), minval=-1, maxval=1)
+                        return step(carry, a), None
+                    s, _ = jax.lax.scan(body, s, jax.random.split(key, args.steps))
+                    return s
+
+                t0 = time.perf_counter()
+                out = jax.block_until_ready(rollout(states, jax.random.PRNGKey(1)))
+                compile_s = time.perf_counter() - t0
+                times = []
+                for r in range(args.repeats):
+                    t0 = time.perf_counter()
+                    out = jax.block_until_ready(rollout(out, jax.random.PRNGKey(2 + r)))
+                    times.append(time.perf_counter() - t0)
+                t = float(np.median(times))
+                agent_sps = n * args.steps / t
+                row = dict(task=task, num_envs=n, mode=mode, agent_steps_per_s=agent_sps,
+                           control_steps_per_s=agent_sps * env.action_repeat,
+                           ms_per_control_step=1e3 * t / (args.steps * env.action_repeat),
+                           compile_plus_first_s=compile_s, action_repeat=env.action_repeat,
+                           iterations=int(env.sim.mj_model.opt.iterations),
+                           ls_iterations=int(env.sim.mj_model.opt.ls_iterations))
+                rows.append(row)
+                print(f"{task:14s} N={n:5d} {mode:8s} {agent_sps:12.0f} agent steps/s "
+                      f"{row['control_steps_per_s']:12.0f} control steps/s "
+                      f"{row['ms_per_control_step']:8.2f} ms/control step (compile {compile_s:.0f}s)", flush=True)
+                save()  # after every row: a run cut short keeps what it measured
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
