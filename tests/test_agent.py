@@ -1,0 +1,221 @@
+"""The CIBC agent: gradient directions, schedule, tracing, seed vmapping, ablations, precision."""
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from cibc_jax import agent
+from cibc_jax.agent import updates as upd
+from cibc_jax.agent.losses import make_losses, to_unit
+
+OBS = (32, 32, 9)
+A = 2
+B = 8
+SMALL = dict(hidden_dim=64, transfer_channels=8)
+
+
+def make_batch(seed=0, b=B):
+    k = jax.random.split(jax.random.PRNGKey(seed), 4)
+    return dict(obs=jax.random.randint(k[0], (b,) + OBS, 0, 256).astype(jnp.uint8),
+                next_obs=jax.random.randint(k[1], (b,) + OBS, 0, 256).astype(jnp.uint8),
+                action=jax.random.uniform(k[2], (b, A), minval=-1, maxval=1),
+                reward=jax.random.uniform(k[3], (b,)),
+                terminal=jnp.zeros((b,)))
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return make_batch()
+
+
+@pytest.fixture(scope="module")
+def state():
+    return agent.init(jax.random.PRNGKey(0), OBS, A, agent.AgentConfig(**SMALL))
+
+
+def test_init_structure_and_bad_input(state):
+    assert set(state.critic) == {"encoder", "q", "w_style"}
+    assert set(state.content) == {"net", "w"} and set(state.style) == {"net"}
+    chex.assert_trees_all_close(state.critic_target["encoder"], state.critic["encoder"])
+    assert float(jnp.exp(state.log_alpha)) == pytest.approx(0.1)
+    assert state.target_entropy == -A
+    conv0 = state.critic["encoder"]["conv0"]["kernel"]
+    chex.assert_shape(conv0, (3, 3, 9, 32))
+    chex.assert_shape(state.critic["encoder"]["fc"]["kernel"], (9 * 9 * 32, 50))  # 32->15->13->11->9
+    with pytest.raises(ValueError, match="obs_shape"):
+        agent.init(jax.random.PRNGKey(0), (32, 32), A)
+    with pytest.raises(ValueError, match="transfer_every"):
+        agent.AgentConfig(transfer_every=0)
+
+
+def test_act_shapes_and_bounds(state, batch):
+    a = agent.act(state, batch["obs"], jax.random.PRNGKey(1))
+    chex.assert_shape(a, (B, A))
+    assert (jnp.abs(a) <= 1).all()
+    det = agent.act(state, batch["obs"][0], jax.random.PRNGKey(1), deterministic=True)
+    chex.assert_shape(det, (A,))
+    chex.assert_trees_all_close(det, agent.act(state, batch["obs"][0], jax.random.PRNGKey(2), True))
+
+
+def _style_args(state, batch):
+    return state.critic["encoder"], state.critic["w_style"], to_unit(batch["obs"]), jax.random.PRNGKey(5)
+
+
+def test_style_step_increases_style_infonce(state, batch):
+    enc, w, images, key = _style_args(state, batch)
+    before = upd.style_loss(state, state.style, enc, w, images, key)
+    style, _, _ = jax.jit(upd.style_update)(state, enc, w, images, key)
+    after = upd.style_loss(state, style, enc, w, images, key)
+    assert float(after) > float(before)
+
+
+def test_content_step_decreases_content_infonce(state, batch):
+    enc, images, key = state.critic["encoder"], to_unit(batch["obs"]), jax.random.PRNGKey(6)
+    before = upd.content_loss(state, state.content, enc, images, key)
+    content, _, _ = jax.jit(upd.content_update)(state, enc, images, key)
+    after = upd.content_loss(state, content, enc, images, key)
+    assert float(after) < float(before)
+
+
+def test_encoder_adversarial_step_decreases_l_total_and_adds_to_critic_gradient(state, batch):
+    losses = make_losses(state.config, state.modules, A)
+    key = jax.random.PRNGKey(7)
+    k_critic, k_adv = jax.random.split(key)
+
+    def l_total(critic):
+        return losses.adversarial_loss(critic, state.style, state.content, batch["obs"], k_adv)[0]
+
+    grads = jax.grad(l_total)(state.critic)
+    opt = optax.adam(1e-3)
+    updates, _ = opt.update(grads, opt.init(state.critic), state.critic)
+    stepped = optax.apply_updates(state.critic, updates)
+    assert float(l_total(stepped)) < float(l_total(state.critic))
+    # The update's critic gradient is the SAC gradient plus exactly this one (eq. 15).
+    with_adv, _ = upd.critic_grads(state, batch, key, True)
+    without, _ = upd.critic_grads(state, batch, key, False)
+    chex.assert_trees_all_close(jax.tree.map(jnp.subtract, with_adv, without), grads, atol=1e-5, rtol=1e-4)
+    assert float(jnp.abs(grads["encoder"]["conv0"]["kernel"]).sum()) > 0
+    assert float(jnp.abs(grads["w_style"]).sum()) > 0
+
+
+def test_fifty_critic_steps_decrease_the_critic_loss(state, batch):
+    losses = make_losses(state.config, state.modules, A)
+    key = jax.random.PRNGKey(8)
+
+    def loss_of(s):
+        return losses.critic_loss(s.critic, s.critic_target, s.actor, s.log_alpha, batch,
+                                  jax.random.split(key)[0])[0]
+
+    @jax.jit
+    def fifty(s):
+        def body(s, _):
+            critic, opt_state, _ = upd.critic_update(s, batch, key, False)
+            return s.replace(critic=critic, critic_opt_state=opt_state), None
+        return jax.lax.scan(body, s, length=50)[0]
+
+    assert float(loss_of(fifty(state))) < 0.5 * float(loss_of(state))
+
+
+def test_actor_loss_gradients_into_the_encoder_are_exactly_zero(state, batch):
+    losses = make_losses(state.config, state.modules, A)
+    grads = jax.grad(lambda c: losses.actor_loss(state.actor, c, state.log_alpha, batch["obs"],
+                                                 jax.random.PRNGKey(9))[0])(state.critic)
+    for leaf in jax.tree.leaves(grads["encoder"]):
+        assert not jnp.any(leaf != 0)
+    actor_grads = jax.grad(lambda p: losses.actor_loss(p, state.critic, state.log_alpha, batch["obs"],
+                                                       jax.random.PRNGKey(9))[0])(state.actor)
+    assert any(float(jnp.abs(g).sum()) > 0 for g in jax.tree.leaves(actor_grads))
+
+
+def test_update_traces_once(state, batch):
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(s, b, k):
+        return agent.update(s, b, k)
+
+    s = state
+    for i in range(3):
+        s, metrics = step(s, batch, jax.random.PRNGKey(i))
+    assert int(s.step) == 3
+    assert np.isfinite(float(metrics["critic_loss"]))
+
+
+def test_schedule_runs_each_part_when_due(batch):
+    config = agent.AgentConfig(**SMALL, transfer_every=3, encoder_adv_every=2)
+    s0 = agent.init(jax.random.PRNGKey(1), OBS, A, config)
+    step = jax.jit(agent.update)
+    s1, m1 = step(s0, batch, jax.random.PRNGKey(1))   # update 1: critic only
+    chex.assert_trees_all_close(s1.actor, s0.actor)
+    chex.assert_trees_all_close(s1.style, s0.style)
+    assert float(m1["adv_total"]) == 0 and float(m1["actor_loss"]) == 0
+    s2, m2 = step(s1, batch, jax.random.PRNGKey(2))   # update 2: + actor, targets, adversarial
+    assert float(m2["adv_total"]) > 0
+    with pytest.raises(AssertionError):
+        chex.assert_trees_all_close(s2.actor, s1.actor)
+    with pytest.raises(AssertionError):
+        chex.assert_trees_all_close(s2.critic_target, s1.critic_target)
+    chex.assert_trees_all_close(s2.content, s0.content)
+    s3, m3 = step(s2, batch, jax.random.PRNGKey(3))   # update 3: + transfer nets
+    assert float(m3["style_infonce"]) > 0 and float(m3["content_infonce"]) > 0
+    with pytest.raises(AssertionError):
+        chex.assert_trees_all_close(s3.style, s2.style)
+    chex.assert_trees_all_close(s3.actor, s2.actor)
+
+
+def test_vmap_over_seeds_gives_independent_agents_and_keeps_conds(batch):
+    config = agent.AgentConfig(**SMALL, transfer_every=2, encoder_adv_every=2)
+    states = agent.init_seeds(jax.random.split(jax.random.PRNGKey(3), 2), OBS, A, config)
+    assert states.step.shape == ()
+    batches = jax.tree.map(lambda x: jnp.stack([x, x]), batch)
+    keys = jax.random.split(jax.random.PRNGKey(4), 2)
+    vupdate = agent.vmap_seeds()
+    new, metrics = jax.jit(vupdate)(states, batches, keys)
+    chex.assert_shape(metrics["critic_loss"], (2,))
+    assert new.step.shape == () and int(new.step) == 1
+    enc = new.critic["encoder"]["conv0"]["kernel"]
+    assert not np.allclose(enc[0], enc[1])
+    # Unscheduled parts stay real conditionals under vmap (no select that runs them anyway).
+    jaxpr = str(jax.make_jaxpr(vupdate)(states, batches, keys))
+    assert jaxpr.count("cond[") >= 4
+
+
+def _conv_count(config, batch):
+    s = agent.init(jax.random.PRNGKey(0), OBS, A, config)
+    return str(jax.make_jaxpr(agent.update)(s, batch, jax.random.PRNGKey(0))).count("conv_general_dilated"), s
+
+
+@pytest.mark.parametrize("style, content", [(False, False), (True, False), (False, True)])
+def test_ablation_flags_remove_networks_and_compute(batch, style, content):
+    full_convs, full = _conv_count(agent.AgentConfig(**SMALL), batch)
+    convs, s = _conv_count(agent.AgentConfig(**SMALL, style=style, content=content), batch)
+    assert (s.style is None) == (not style) and (s.content is None) == (not content)
+    assert ("w_style" in s.critic) == style
+    assert agent.count_params(s) < agent.count_params(full)
+    assert convs < full_convs
+    _, metrics = jax.jit(agent.update)(s, batch, jax.random.PRNGKey(0))
+    assert ("style_infonce" in metrics) == style and ("content_infonce" in metrics) == content
+    assert ("adv_total" in metrics) == (style or content)
+
+
+def test_bf16_compute_keeps_fp32_params_and_losses(batch):
+    s = agent.init(jax.random.PRNGKey(0), OBS, A, agent.AgentConfig(**SMALL, compute_dtype="bfloat16"))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(s.critic))
+    s2, metrics = jax.jit(agent.update)(s, batch, jax.random.PRNGKey(0))
+    assert metrics["critic_loss"].dtype == jnp.float32 and np.isfinite(float(metrics["critic_loss"]))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(s2.critic))
+    jaxpr = str(jax.make_jaxpr(agent.update)(s, batch, jax.random.PRNGKey(0)))
+    assert "bf16" in jaxpr
+
+
+def test_shift_augmentation_runs_through_update(batch):
+    s = agent.init(jax.random.PRNGKey(0), OBS, A, agent.AgentConfig(**SMALL, augment="shift"))
+    _, metrics = jax.jit(agent.update)(s, batch, jax.random.PRNGKey(0))
+    assert np.isfinite(float(metrics["critic_loss"]))
+
+
+def test_update_under_key_reuse_checking(state, batch):
+    with jax.debug_key_reuse(True):
+        s, _ = agent.update(state, batch, jax.random.key(0))
+        agent.act(s, batch["obs"], jax.random.key(1))
