@@ -1,0 +1,161 @@
+"""On-device circular replay buffer of uint8 frames, each stored once; stacks rebuilt at sample time.
+
+Layout for `num_envs` envs stepped together (one `insert` per env step, all envs at once):
+slot `i` of env `e` holds one transition of that env, `(action, reward, terminal, last)`,
+and the frame it led to (the true next frame, also where the episode ended). An episode's
+first frame (the reset frame) is kept once in a small ring `starts`, indexed by the
+episode's number. A transition's observation at episode time `p` stacks the frames of
+times `p-k+1 .. p`, clamped at 0 like the env's reset stack, so no stack ever spans an
+episode boundary. Truncation (`last` without `terminal`) is bootstrapped through.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+class ReplayBuffer(struct.PyTreeNode):
+    frames: jax.Array        # uint8 (N, C, H, W, 3): the frame each transition led to
+    starts: jax.Array        # uint8 (N, E, H, W, 3): reset frame of episode e % E
+    action: jax.Array        # (N, C, A)
+    reward: jax.Array        # (N, C)
+    terminal: jax.Array      # bool (N, C): true termination (no bootstrap)
+    episode_time: jax.Array  # int32 (N, C): the transition's time in its episode (0 = first)
+    episode: jax.Array       # int32 (N, C): its episode number (per env)
+    current_time: jax.Array  # int32 (N,): time of the next transition
+    current_episode: jax.Array  # int32 (N,)
+    inserted: jax.Array      # int32 (): transitions inserted per env so far
+    frame_stack: int = struct.field(pytree_node=False)
+
+    @property
+    def capacity_per_env(self) -> int:
+        return self.frames.shape[1]
+
+    @property
+    def num_envs(self) -> int:
+        return self.frames.shape[0]
+
+
+def nbytes(capacity: int, num_envs: int, frame_shape: tuple[int, int, int], action_size: int,
+           episode_steps: int) -> int:
+    """Bytes the buffer will allocate (frames dominate)."""
+    per_env = math.ceil(capacity / num_envs)
+    h, w, c = frame_shape
+    starts = _start_slots(per_env, episode_steps)
+    return num_envs * (per_env * (h * w * c + 4 * action_size + 4 + 1 + 4 + 4) + starts * h * w * c)
+
+
+def _start_slots(per_env: int, episode_steps: int) -> int:
+    # Episodes of `episode_steps` transitions: at most per_env / episode_steps + 2 overlap the buffer.
+    return per_env // max(episode_steps, 1) + 2
+
+
+def init(capacity: int, num_envs: int, frame_shape: tuple[int, int, int], action_size: int,
+         frame_stack: int, episode_steps: int) -> ReplayBuffer:
+    """An empty buffer of `capacity` transitions in all (split evenly over the envs)."""
+    if capacity < num_envs:
+        raise ValueError(f"replay capacity {capacity} is smaller than the number of envs {num_envs}")
+    per_env = math.ceil(capacity / num_envs)
+    n_starts = _start_slots(per_env, episode_steps)
+    h, w, c = frame_shape
+    return ReplayBuffer(
+        frames=jnp.zeros((num_envs, per_env, h, w, c), jnp.uint8),
+        starts=jnp.zeros((num_envs, n_starts, h, w, c), jnp.uint8),
+        action=jnp.zeros((num_envs, per_env, action_size), jnp.float32),
+        reward=jnp.zeros((num_envs, per_env), jnp.float32),
+        terminal=jnp.zeros((num_envs, per_env), bool),
+        episode_time=jnp.zeros((num_envs, per_env), jnp.int32),
+        episode=jnp.full((num_envs, per_env), -1, jnp.int32),
+        current_time=jnp.zeros((num_envs,), jnp.int32),
+        current_episode=jnp.zeros((num_envs,), jnp.int32),
+        inserted=jnp.zeros((), jnp.int32),
+        frame_stack=int(frame_stack))
+
+
+def start_episodes(buffer: ReplayBuffer, reset_frames: jax.Array) -> ReplayBuffer:
+    """Record the first frame (N, H, W, 3) of every env's current episode."""
+    slot = buffer.current_episode % buffer.starts.shape[1]
+    starts = buffer.starts.at[jnp.arange(buffer.num_envs), slot].set(reset_frames)
+    return buffer.replace(starts=starts)
+
+
+def insert(buffer: ReplayBuffer, action: jax.Array, reward: jax.Array, next_frame: jax.Array,
+           terminal: jax.Array, last: jax.Array, reset_frame: jax.Array) -> ReplayBuffer:
+    """Append one transition per env.
+
+    Args:
+      action (N, A), reward (N,): what was done and earned.
+      next_frame (N, H, W, 3): the frame the transition led to (the final frame where it ended).
+      terminal (N,): true termination; last (N,): the episode ended (termination or time limit).
+      reset_frame (N, H, W, 3): the next episode's first frame, used where `last`.
+    """
+    n = buffer.num_envs
+    envs = jnp.arange(n)
+    slot = buffer.inserted % buffer.capacity_per_env
+    buffer = buffer.replace(
+        frames=buffer.frames.at[:, slot].set(next_frame),
+        action=buffer.action.at[:, slot].set(action),
+        reward=buffer.reward.at[:, slot].set(reward),
+        terminal=buffer.terminal.at[:, slot].set(terminal),
+        episode_time=buffer.episode_time.at[:, slot].set(buffer.current_time),
+        episode=buffer.episode.at[:, slot].set(buffer.current_episode),
+        inserted=buffer.inserted + 1)
+    new_episode = buffer.current_episode + last.astype(jnp.int32)
+    start_slot = new_episode % buffer.starts.shape[1]
+    # Only envs whose episode ended overwrite a start frame (others write back their own).
+    starts = buffer.starts.at[envs, start_slot].set(
+        jnp.where(last[:, None, None, None], reset_frame, buffer.starts[envs, start_slot]))
+    return buffer.replace(starts=starts, current_episode=new_episode,
+                          current_time=jnp.where(last, 0, buffer.current_time + 1))
+
+
+def valid_mask(buffer: ReplayBuffer) -> jax.Array:
+    """(N, C) bool: slots whose transition and whole frame stacks are still in the buffer."""
+    cap, k = buffer.capacity_per_env, buffer.frame_stack
+    slots = jnp.arange(cap)
+    newest = buffer.inserted - 1
+    # Absolute insertion index of each slot (the most recent write to it).
+    absolute = newest - ((newest - slots) % cap)
+    filled = (absolute >= 0) & (buffer.inserted > 0)
+    oldest = jnp.maximum(buffer.inserted - cap, 0)
+    # Frames of episode times >= 1 live in earlier slots: the stack reaches back min(p, k) slots.
+    reach = jnp.minimum(buffer.episode_time, k)
+    frames_kept = (absolute[None, :] - reach) >= oldest
+    start_kept = buffer.episode > (buffer.current_episode[:, None] - buffer.starts.shape[1])
+    return filled[None, :] & frames_kept & start_kept & (buffer.episode >= 0)
+
+
+def _frame_at(buffer: ReplayBuffer, env, slot, time_in_episode, episode_time):
+    """The frame seen at episode time `q` for the transition at `slot` (time `p`)."""
+    cap = buffer.capacity_per_env
+    q = jnp.maximum(time_in_episode, 0)
+    earlier_slot = (slot - episode_time + q - 1) % cap
+    start = buffer.starts[env, buffer.episode[env, slot] % buffer.starts.shape[1]]
+    return jnp.where(q == 0, start, buffer.frames[env, earlier_slot])
+
+
+def gather(buffer: ReplayBuffer, env: jax.Array, slot: jax.Array) -> dict:
+    """The transitions at (env, slot) with rebuilt stacks: obs/next_obs uint8 (B, H, W, 3k)."""
+    k = buffer.frame_stack
+
+    def one(e, s):
+        p = buffer.episode_time[e, s]
+        obs = [_frame_at(buffer, e, s, p - j, p) for j in range(k - 1, -1, -1)]
+        nxt = obs[1:] + [buffer.frames[e, s]]
+        return jnp.concatenate(obs, -1), jnp.concatenate(nxt, -1)
+
+    obs, next_obs = jax.vmap(one)(env, slot)
+    return dict(obs=obs, next_obs=next_obs, action=buffer.action[env, slot],
+                reward=buffer.reward[env, slot], terminal=buffer.terminal[env, slot].astype(jnp.float32))
+
+
+def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> dict:
+    """`batch_size` transitions drawn uniformly (with replacement) from the valid entries."""
+    mask = valid_mask(buffer).reshape(-1)
+    logits = jnp.where(mask, 0.0, -jnp.inf)
+    flat = jax.random.categorical(key, logits, shape=(batch_size,))
+    env, slot = jnp.divmod(flat, buffer.capacity_per_env)
+    return gather(buffer, env, slot)
