@@ -235,8 +235,11 @@ def check_replay_fits(cfg: TrainConfig, d: Derived) -> None:
                          f"{device.platform} has {limit / 2**30:.1f} GiB; lower --replay-capacity or --seeds")
 
 
-def _to_host(tree) -> dict:
-    return {k: np.asarray(v).tolist() for k, v in tree.items()}
+def _jsonable(value):
+    """Arrays -> lists, NaN -> None (e.g. no episode ended in a chunk), so rows are strict JSON."""
+    arr = np.asarray(value, dtype=float)
+    out = np.where(np.isnan(arr), None, arr).tolist() if arr.ndim else (None if np.isnan(arr) else float(arr))
+    return out
 
 
 class Run:
@@ -324,7 +327,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
             frames = (chunk + 1) * frames_per_chunk
             _check_finite(summary, run)
             row = {"chunk": chunk + 1, "frames": frames, "fps_per_seed": frames_per_chunk / seconds,
-                   "seconds": seconds, **{k: np.asarray(v).tolist() for k, v in summary.items()
+                   "seconds": seconds, **{k: _jsonable(v) for k, v in summary.items()
                                           if k != "physics_finite"}}
             if chunk == start_chunk and not accelerator:
                 eta = seconds * (end_chunk - chunk - 1)
@@ -332,10 +335,10 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
                       f"{eta / 60:.0f} more minutes for {cfg.frames} frames", file=sys.stderr, flush=True)
             due_eval = frames // cfg.eval_every > (frames - frames_per_chunk) // cfg.eval_every
             if due_eval or chunk + 1 == d.n_chunks:
-                eval_key, k = jax.random.split(eval_key)
-                returns, video = evaluate(carry.agents, k)
+                # Keyed by the chunk index, so a resumed run evaluates exactly as an uninterrupted one.
+                returns, video = evaluate(carry.agents, jax.random.fold_in(eval_key, chunk + 1))
                 last_eval = np.asarray(returns)
-                row["eval_return"] = last_eval.tolist()
+                row["eval_return"] = _jsonable(last_eval)
                 run.log(row)
                 rows.append(row)
                 artefacts.learning_curve(out)
