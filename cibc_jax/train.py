@@ -168,7 +168,37 @@ def make_chunk(cfg: TrainConfig, d: Derived):
         summary["physics_finite"] = finite
         return carry, summary
 
-    return jax.jit(chunk, donate_argnums=0)
+    return chunk
+
+
+def resolve_devices(devices: str | int, seeds: int, available: list | None = None) -> list:
+    """The devices to shard seeds over: 'all' (the most that divide the seeds) or a count,
+    which must divide the seeds (no padding: a padded seed would cost a device for nothing)."""
+    available = jax.devices() if available is None else available
+    n = len(available) if devices in ("all", 0, None) else int(devices)
+    if not 1 <= n <= len(available):
+        raise SystemExit(f"error: --devices {devices}: {len(available)} device(s) available")
+    n = min(n, seeds) if devices in ("all", 0, None) else n
+    while seeds % n:  # 'all' picks the largest count that divides the seeds
+        if devices not in ("all", 0, None):
+            raise SystemExit(f"error: --seeds {seeds} does not divide over --devices {n}; "
+                             f"use a multiple of {n} seeds or fewer devices")
+        n -= 1
+    return available[:n]
+
+
+def seed_shardings(carry: Carry, devices: list):
+    """Shard every per-seed leaf along its leading axis over a 1-D 'seed' mesh; scalars replicate.
+
+    Every array in the carry with a leading axis is indexed by seed (agents, buffers, keys)
+    or by seed-major env (env states, seeds x envs), so splitting that axis keeps each
+    seed's data, and its gradients, on one device.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.asarray(devices), ("seed",))
+    split, replicated = NamedSharding(mesh, PartitionSpec("seed")), NamedSharding(mesh, PartitionSpec())
+    return jax.tree.map(lambda leaf: split if leaf.ndim else replicated, carry)
 
 
 def make_eval(cfg: TrainConfig, d: Derived, record_video: bool = True):
@@ -295,8 +325,12 @@ def _leaves_to_save(carry) -> dict:
 
 
 def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = True,
-          max_chunks: int | None = None) -> list[dict]:
-    """Run (or continue) training; returns the metric rows logged in this call."""
+          max_chunks: int | None = None, devices: str | int = "all") -> list[dict]:
+    """Run (or continue) training; returns the metric rows logged in this call.
+
+    Seeds are sharded over `devices` ('all' or a count; multi-host: call
+    `jax.distributed.initialize()` first and every process runs this same function).
+    """
     d = derive(cfg)
     check_replay_fits(cfg, d)
     run = Run(out)
@@ -307,7 +341,10 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
     start_chunk = 0
     if resume:
         carry, start_chunk = run.restore(carry)
-    chunk_fn = make_chunk(cfg, d)
+    used = resolve_devices(devices, cfg.seeds)
+    shardings = seed_shardings(carry, used)
+    carry = jax.device_put(carry, shardings)
+    chunk_fn = jax.jit(make_chunk(cfg, d), donate_argnums=0, out_shardings=(shardings, None))
     evaluate = make_eval(cfg, d)
     accelerator = jax.devices()[0].platform != "cpu"
     if not accelerator:
@@ -418,6 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="run directory (default runs/TASK)")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    p.add_argument("--devices", default="all", help="'all' or how many devices to shard seeds over")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -464,7 +502,10 @@ def main(argv=None) -> int:
                 parser.error(f"run directory {out} exists; pass --resume {out} or --overwrite")
             import shutil
             shutil.rmtree(out)
-    rows = train(cfg, out, resume=bool(args.resume), progress=not args.no_progress)
+    if args.devices != "all" and not args.devices.isdigit():
+        parser.error(f"--devices must be 'all' or a positive count, got {args.devices!r}")
+    rows = train(cfg, out, resume=bool(args.resume), progress=not args.no_progress,
+                 devices=args.devices if args.devices == "all" else int(args.devices))
     if rows and "eval_return" in rows[-1]:
         print(f"final eval return per seed: {rows[-1]['eval_return']}  (run directory: {out})")
     return 0

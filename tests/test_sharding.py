@@ -1,0 +1,55 @@
+"""Seeds sharded over 4 (forced host) devices give the same per-seed metrics as unsharded."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cibc_jax import train as T
+
+HERE = os.path.dirname(__file__)
+STATIC = {"seconds", "fps_per_seed"}
+
+
+def _run(devices, out):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([HERE, os.path.dirname(HERE), os.environ.get("PYTHONPATH", "")]),
+               JAX_COMPILATION_CACHE_DIR=os.path.join(HERE, "..", ".jax_cache"))
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "sharded_run.py"), str(devices), out],
+                          capture_output=True, text=True, env=env, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [l for l in proc.stdout.splitlines() if l.startswith("ROWS")][-1]
+    return json.loads(line[4:])
+
+
+def test_four_sharded_seeds_match_unsharded(tmp_path):
+    sharded = _run(4, str(tmp_path / "sharded"))
+    single = _run(1, str(tmp_path / "single"))
+    assert len(sharded) == len(single) == 1
+    a, b = sharded[0], single[0]
+    assert set(a) == set(b) and len(a["critic_loss"]) == 4
+    for key in set(a) - STATIC:
+        if key == "train_return" and a[key] == b[key]:
+            continue
+        # XLA compiles the partitioned program differently, so values agree to rounding that the
+        # updates and 125-step eval episodes amplify (seen after 5 updates: entropy 0.2%,
+        # eval return 0.7%), not bit for bit. Mixed or swapped seeds differ by far more (below).
+        np.testing.assert_allclose(np.asarray(a[key], float), np.asarray(b[key], float), rtol=2e-2,
+                                   atol=1e-5, err_msg=key)
+    assert float(np.max(np.abs(a["critic_loss"]))) > 0  # updates did run
+    # The seeds themselves differ well beyond that tolerance, so a mix-up would be caught.
+    entropy = np.asarray(b["entropy"])
+    assert np.ptp(entropy) > 0.1 * np.max(np.abs(entropy))
+
+
+def test_device_counts_and_uneven_seeds():
+    four = ["d0", "d1", "d2", "d3"]
+    assert T.resolve_devices("all", 4, four) == four
+    assert T.resolve_devices("all", 6, four) == four[:3]   # the most devices that divide 6 seeds
+    assert T.resolve_devices("all", 1, four) == four[:1]
+    assert T.resolve_devices(2, 6, four) == four[:2]
+    with pytest.raises(SystemExit, match="does not divide"):
+        T.resolve_devices(4, 6, four)
+    with pytest.raises(SystemExit, match="4 device"):
+        T.resolve_devices(8, 8, four)
