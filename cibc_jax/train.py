@@ -92,7 +92,7 @@ def init_carry(cfg: TrainConfig, d: Derived) -> Carry:
     agents = agent.init_seeds(per_seed[:, 0], env.observation_shape, env.action_size, cfg.agent)
     batched = envs.VmapAutoReset(env, s * n)
     env_keys = jax.vmap(lambda k: jax.random.split(k, n))(per_seed[:, 1]).reshape((s * n,) + keys.shape[1:])
-    env_state = jax.jit(lambda ks: _reset_batch(batched, ks))(env_keys)
+    env_state = jax.jit(batched.reset_from_keys)(env_keys)
     capacity = max(cfg.replay_capacity, n)
     buffer = replay.init(capacity, n, env.observation_shape[:2] + (3,), env.action_size,
                          cfg.frame_stack, env.max_agent_steps)
@@ -100,11 +100,6 @@ def init_carry(cfg: TrainConfig, d: Derived) -> Carry:
     buffers = jax.vmap(lambda f: replay.start_episodes(buffer, f))(first)
     return Carry(agents=agents, buffers=buffers, env_state=env_state, key=per_seed[:, 2],
                  iteration=jnp.zeros((), jnp.int32))
-
-
-def _reset_batch(batched: envs.VmapAutoReset, keys):
-    state = jax.vmap(batched.env.reset)(keys)
-    return batched._annotate(state, state.obs, jnp.zeros(keys.shape[0]))
 
 
 def make_chunk(cfg: TrainConfig, d: Derived):
@@ -201,7 +196,7 @@ def seed_shardings(carry: Carry, devices: list):
     return jax.tree.map(lambda leaf: split if leaf.ndim else replicated, carry)
 
 
-def make_eval(cfg: TrainConfig, d: Derived, record_video: bool = True):
+def make_eval(cfg: TrainConfig, d: Derived):
     """Mean return of `eval_episodes` deterministic episodes per seed, plus seed 0's first episode frames."""
     env, s, e = d.env, cfg.seeds, cfg.eval_episodes
 

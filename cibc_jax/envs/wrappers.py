@@ -35,7 +35,13 @@ class VmapAutoReset:
                                    "terminal_return": terminal_return})
 
     def reset(self, key: jax.Array) -> State:
-        state = jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+        return self.reset_from_keys(jax.random.split(key, self.num_envs))
+
+    def reset_from_keys(self, keys: jax.Array) -> State:
+        """Reset every env from its own key (`keys` has one row per env)."""
+        if keys.shape[0] != self.num_envs:
+            raise ValueError(f"expected {self.num_envs} keys, got {keys.shape[0]}")
+        state = jax.vmap(self.env.reset)(keys)
         return self._annotate(state, state.obs, jnp.zeros(self.num_envs))
 
     def step(self, state: State, action: jax.Array) -> State:
