@@ -152,10 +152,21 @@ def gather(buffer: ReplayBuffer, env: jax.Array, slot: jax.Array) -> dict:
                 reward=buffer.reward[env, slot], terminal=buffer.terminal[env, slot].astype(jnp.float32))
 
 
+def sample_indices(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> tuple[jax.Array, jax.Array]:
+    """(env, slot) of `batch_size` transitions drawn uniformly, with replacement, from the valid entries.
+
+    The r-th valid entry (r uniform in [0, count)) is found by a binary search in the running
+    count of valid entries: O(N*C + B log(N*C)) work, where `jax.random.categorical` over
+    N*C masked logits would draw B*N*C Gumbel numbers per batch.
+    """
+    mask = valid_mask(buffer).reshape(-1)
+    running = jnp.cumsum(mask.astype(jnp.int32))
+    rank = jax.random.randint(key, (batch_size,), 0, jnp.maximum(running[-1], 1))
+    flat = jnp.searchsorted(running, rank, side="right")  # first entry whose count exceeds rank
+    return jnp.divmod(flat, buffer.capacity_per_env)
+
+
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> dict:
     """`batch_size` transitions drawn uniformly (with replacement) from the valid entries."""
-    mask = valid_mask(buffer).reshape(-1)
-    logits = jnp.where(mask, 0.0, -jnp.inf)
-    flat = jax.random.categorical(key, logits, shape=(batch_size,))
-    env, slot = jnp.divmod(flat, buffer.capacity_per_env)
+    env, slot = sample_indices(buffer, key, batch_size)
     return gather(buffer, env, slot)

@@ -3,10 +3,13 @@
     python -m cibc_jax.train --task walker_walk [--frames 500000] [--seeds 3] [--num-envs 1]
         [--no-style] [--no-content] [--augment shift] [--out runs/NAME] [--resume DIR]
 
-Seeds are vmapped (envs, buffers and agents, each with its own keys). The envs of all
-seeds are stepped as one batch so that auto-reset stays a real conditional, and the
-agents are vmapped with an unbatched update counter (`agent.vmap_seeds`). The host only
-loops over chunks: logging, evaluation, checkpoints.
+Seeds are batched (envs, buffers and agents, each with its own keys). The envs of all
+seeds are stepped as one batch so that auto-reset stays a real conditional; the agents
+run seed after seed with `lax.map` (`agent.map_seeds`, default) or vmapped
+(`agent.vmap_seeds`), always with one unbatched update counter so that the schedule's
+conds stay conds. With several devices the chunk is `shard_map`ped: each device runs
+this same program on its share of the seeds. The host only loops over chunks: logging,
+evaluation, checkpoints.
 """
 from __future__ import annotations
 
@@ -48,6 +51,7 @@ class TrainConfig:
     frame_stack: int = 3
     action_repeat: int = 0         # 0 = the task's default
     seed: int = 0
+    seed_loop: str = "map"         # how one device runs its seeds: 'map' (lax.map) or 'vmap'
     agent: AgentConfig = AgentConfig()
 
     def env_kwargs(self) -> dict:
@@ -102,20 +106,24 @@ def init_carry(cfg: TrainConfig, d: Derived) -> Carry:
                  iteration=jnp.zeros((), jnp.int32))
 
 
-def make_chunk(cfg: TrainConfig, d: Derived):
-    """The compiled chunk: `iters_per_chunk` iterations of act -> step -> insert -> update."""
-    env, s, n = d.env, cfg.seeds, cfg.num_envs
+def make_chunk(cfg: TrainConfig, d: Derived, seeds: int | None = None):
+    """The compiled chunk: `iters_per_chunk` iterations of act -> step -> insert -> update.
+
+    `seeds` is how many seeds this program holds (default all; fewer per device under
+    `shard_map`). Each per-seed output of the summary has that leading axis.
+    """
+    env, n = d.env, cfg.num_envs
+    s = cfg.seeds if seeds is None else seeds
     batched = envs.VmapAutoReset(env, s * n)
     lo, hi = env.action_spec
 
-    def act_one(a_state, obs, key):
-        return agent.act(a_state, obs, key)
+    act_seeds = agent.act_seeds(cfg.seed_loop)
+    update_seeds = agent.seed_loop(cfg.seed_loop)
 
     def iteration(carry: Carry, _):
         keys = jax.vmap(lambda k: jax.random.split(k, 4))(carry.key)  # (S, 4, key)
         obs = carry.env_state.obs.reshape((s, n) + env.observation_shape)
-        axes = agent.seed_axes(carry.agents)
-        policy = jax.vmap(act_one, in_axes=(axes, 0, 0))(carry.agents, obs, keys[:, 1])
+        policy = act_seeds(carry.agents, obs, keys[:, 1])
         uniform = jax.vmap(lambda k: jax.random.uniform(k, (n, env.action_size), minval=lo, maxval=hi))(keys[:, 2])
         warm = carry.iteration * n < cfg.init_steps
         action = jnp.where(warm, uniform, policy)
@@ -133,7 +141,7 @@ def make_chunk(cfg: TrainConfig, d: Derived):
             def one(agents, k):
                 ks = jax.vmap(jax.random.split)(k)
                 batch = jax.vmap(lambda b, kk: replay.sample(b, kk, cfg.batch_size))(buffers, ks[:, 0])
-                return agent.vmap_seeds()(agents, batch, ks[:, 1])
+                return update_seeds(agents, batch, ks[:, 1])
             update_keys = jax.vmap(lambda k: jax.random.split(k, d.updates_per_iter))(keys[:, 3])
             agents, metrics = jax.lax.scan(one, agents, jnp.swapaxes(update_keys, 0, 1))
             return agents, jax.tree.map(lambda m: jnp.mean(m, 0), metrics)
@@ -146,7 +154,8 @@ def make_chunk(cfg: TrainConfig, d: Derived):
         agents, metrics = jax.lax.cond((carry.iteration + 1) * n >= cfg.init_steps, do_updates,
                                        no_updates, carry.agents)
         out = dict(metrics, episode_return=per_seed(state.info["terminal_return"]),
-                   episode_ended=per_seed(ended), qpos_finite=jnp.all(jnp.isfinite(state.data.qpos)))
+                   episode_ended=per_seed(ended),
+                   qpos_finite=jnp.all(per_seed(jnp.isfinite(state.data.qpos)), axis=(1, 2)))
         new = carry.replace(agents=agents, buffers=buffers, env_state=state, key=keys[:, 0],
                             iteration=carry.iteration + 1)
         return new, out
@@ -155,7 +164,7 @@ def make_chunk(cfg: TrainConfig, d: Derived):
         carry, out = jax.lax.scan(iteration, carry, length=d.iters_per_chunk)
         ended = out.pop("episode_ended")
         returns = out.pop("episode_return")
-        finite = jnp.all(out.pop("qpos_finite"))
+        finite = jnp.all(out.pop("qpos_finite"), axis=0)  # per seed
         summary = {k: jnp.mean(v, 0) for k, v in out.items()}  # per seed
         n_ended = jnp.sum(ended, axis=(0, 2))
         summary["train_return"] = jnp.where(n_ended > 0, jnp.sum(returns, axis=(0, 2)) / jnp.maximum(n_ended, 1),
@@ -182,40 +191,59 @@ def resolve_devices(devices: str | int, seeds: int, available: list | None = Non
     return available[:n]
 
 
-def seed_shardings(carry: Carry, devices: list):
-    """Shard every per-seed leaf along its leading axis over a 1-D 'seed' mesh; scalars replicate.
+def seed_specs(carry: Carry):
+    """PartitionSpecs splitting every per-seed leaf along its leading axis; scalars replicate.
 
     Every array in the carry with a leading axis is indexed by seed (agents, buffers, keys)
     or by seed-major env (env states, seeds x envs), so splitting that axis keeps each
     seed's data, and its gradients, on one device.
     """
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    from jax.sharding import PartitionSpec
+    return jax.tree.map(lambda leaf: PartitionSpec("seed") if leaf.ndim else PartitionSpec(), carry)
 
+
+def seed_shardings(carry: Carry, devices: list):
+    """`seed_specs` as NamedShardings over a 1-D 'seed' mesh of `devices`."""
+    from jax.sharding import Mesh, NamedSharding
     mesh = Mesh(np.asarray(devices), ("seed",))
-    split, replicated = NamedSharding(mesh, PartitionSpec("seed")), NamedSharding(mesh, PartitionSpec())
-    return jax.tree.map(lambda leaf: split if leaf.ndim else replicated, carry)
+    return jax.tree.map(lambda spec: NamedSharding(mesh, spec), seed_specs(carry))
 
 
-def make_eval(cfg: TrainConfig, d: Derived):
-    """Mean return of `eval_episodes` deterministic episodes per seed, plus seed 0's first episode frames."""
-    env, s, e = d.env, cfg.seeds, cfg.eval_episodes
+def per_device(make, cfg: TrainConfig, d: Derived, devices: list, in_specs, out_specs, donate=()):
+    """jit `make(cfg, d, seeds)` on one device, or `shard_map` it over a 'seed' mesh of `devices`.
 
-    @jax.jit
-    def evaluate(agents, key):
-        keys = jax.random.split(key, s * e)
+    Under `shard_map` each device runs exactly the single-device program on its
+    `seeds / len(devices)` seeds: nothing crosses devices, so gradients never mix.
+    """
+    if len(devices) == 1:
+        return jax.jit(make(cfg, d, cfg.seeds), donate_argnums=donate)
+    from jax.sharding import Mesh
+    mesh = Mesh(np.asarray(devices), ("seed",))
+    local = make(cfg, d, cfg.seeds // len(devices))
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False),
+                   donate_argnums=donate)
+
+
+def make_eval(cfg: TrainConfig, d: Derived, seeds: int | None = None):
+    """`evaluate(agents, keys (seeds * eval_episodes,))` -> (mean deterministic return per seed,
+    frames (1, T, H, W, 3) of the first seed's first episode)."""
+    env, e = d.env, cfg.eval_episodes
+    s = cfg.seeds if seeds is None else seeds
+    policy = agent.act_seeds(cfg.seed_loop, deterministic=True)
+
+    def evaluate(agents, keys):
         state = jax.vmap(env.reset)(keys)
-        axes = agent.seed_axes(agents)
+        unused = jax.random.split(jax.random.PRNGKey(0), s)  # deterministic actions draw nothing
 
         def step(state, _):
             obs = state.obs.reshape((s, e) + env.observation_shape)
-            action = jax.vmap(lambda a, o: agent.act(a, o, jax.random.PRNGKey(0), deterministic=True),
-                              in_axes=(axes, 0))(agents, obs)
+            action = policy(agents, obs, unused)
             state = jax.vmap(env.step)(state, action.reshape(s * e, -1))
             return state, state.obs[0, ..., -3:]
 
         state, frames = jax.lax.scan(step, state, length=env.max_agent_steps)
         returns = state.metrics["episode_return"].reshape(s, e).mean(1)
-        return returns, frames
+        return returns, frames[None]
 
     return evaluate
 
@@ -337,10 +365,11 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
     if resume:
         carry, start_chunk = run.restore(carry)
     used = resolve_devices(devices, cfg.seeds)
-    shardings = seed_shardings(carry, used)
-    carry = jax.device_put(carry, shardings)
-    chunk_fn = jax.jit(make_chunk(cfg, d), donate_argnums=0, out_shardings=(shardings, None))
-    evaluate = make_eval(cfg, d)
+    from jax.sharding import PartitionSpec
+    carry = jax.device_put(carry, seed_shardings(carry, used))
+    specs, by_seed = seed_specs(carry), PartitionSpec("seed")
+    chunk_fn = per_device(make_chunk, cfg, d, used, (specs,), (specs, by_seed), donate=0)
+    evaluate = per_device(make_eval, cfg, d, used, (seed_specs(carry.agents), by_seed), (by_seed, by_seed))
     accelerator = jax.devices()[0].platform != "cpu"
     if not accelerator:
         print("note: no accelerator found, running on CPU; this is slow. Shorten the run with --frames.",
@@ -368,7 +397,9 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
             due_eval = frames // cfg.eval_every > (frames - frames_per_chunk) // cfg.eval_every
             if due_eval or chunk + 1 == d.n_chunks:
                 # Keyed by the chunk index, so a resumed run evaluates exactly as an uninterrupted one.
-                returns, video = evaluate(carry.agents, jax.random.fold_in(eval_key, chunk + 1))
+                keys = jax.random.split(jax.random.fold_in(eval_key, chunk + 1), cfg.seeds * cfg.eval_episodes)
+                returns, video = evaluate(carry.agents, keys)
+                video = video[0]
                 last_eval = np.asarray(returns)
                 row["eval_return"] = _jsonable(last_eval)
                 run.log(row)
@@ -393,8 +424,10 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
 
 
 def _check_finite(summary: dict, run: Run) -> None:
-    if not bool(summary["physics_finite"]):
-        raise SystemExit(f"error: NaN in the physics state; last good checkpoint kept in {run.ckpt_dir}")
+    finite = np.asarray(summary["physics_finite"]).reshape(-1)
+    if not finite.all():
+        raise SystemExit(f"error: NaN in the physics state of seed(s) {np.flatnonzero(~finite).tolist()}; "
+                         f"last good checkpoint kept in {run.ckpt_dir}")
     for k, v in summary.items():
         if k in ("train_return", "physics_finite"):
             continue
@@ -447,6 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--augment", choices=["none", "shift"], default="none")
     p.add_argument("--hidden-dim", type=int, default=1024)
     p.add_argument("--bf16", action="store_true", help="bf16 convs and matmuls")
+    p.add_argument("--seed-loop", choices=["map", "vmap"], default="map",
+                   help="how a device runs its seeds: 'map' one after another (default, fast convs on "
+                        "GPUs) or 'vmap' batched (grouped convs)")
     p.add_argument("--out", default=None, help="run directory (default runs/TASK)")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
@@ -472,7 +508,8 @@ def config_from_args(args, parser) -> TrainConfig:
                        replay_capacity=args.replay_capacity, updates_per_step=args.updates_per_step,
                        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                        ckpt_every=args.ckpt_every, chunk_frames=args.chunk_frames, height=args.size,
-                       width=args.size, action_repeat=args.action_repeat, seed=args.seed, agent=agent_cfg)
+                       width=args.size, action_repeat=args.action_repeat, seed=args.seed,
+                       seed_loop=args.seed_loop, agent=agent_cfg)
 
 
 def load_config(path: str) -> TrainConfig:

@@ -181,6 +181,35 @@ def test_vmap_over_seeds_gives_independent_agents_and_keeps_conds(batch):
     assert jaxpr.count("cond[") >= 4
 
 
+def test_map_over_seeds_equals_each_seed_alone_without_grouped_convs(batch):
+    config = agent.AgentConfig(**SMALL, transfer_every=2, encoder_adv_every=2)
+    states = agent.init_seeds(jax.random.split(jax.random.PRNGKey(3), 2), OBS, A, config)
+    batches = jax.tree.map(lambda x: jnp.stack([x, x[::-1]]), batch)
+    mapped, looped = jax.jit(agent.map_seeds()), jax.jit(agent.update)
+    new = states
+    for i in range(3):  # updates 1..3 include the transfer-net and adversarial steps
+        keys = jax.random.split(jax.random.PRNGKey(10 + i), 2)
+        new, metrics = mapped(new, batches, keys)
+        chex.assert_shape(metrics["critic_loss"], (2,))
+    assert new.step.shape == () and int(new.step) == 3
+    for seed in range(2):
+        alone = jax.tree.map(lambda x: x[seed], states.replace(step=None)).replace(step=states.step)
+        for i in range(3):
+            keys = jax.random.split(jax.random.PRNGKey(10 + i), 2)
+            alone, _ = looped(alone, jax.tree.map(lambda x: x[seed], batches), keys[seed])
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[seed], new.critic), alone.critic, rtol=1e-5, atol=1e-6)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[seed], new.style), alone.style, rtol=1e-5, atol=1e-6)
+    keys = jax.random.split(jax.random.PRNGKey(4), 2)
+    mapped_jaxpr = str(jax.make_jaxpr(agent.map_seeds())(states, batches, keys))
+    vmapped_jaxpr = str(jax.make_jaxpr(agent.vmap_seeds())(states, batches, keys))
+    # vmap turns every conv into a grouped one (one group per seed); map keeps plain convs.
+    assert "feature_group_count=2" in vmapped_jaxpr
+    assert "feature_group_count=2" not in mapped_jaxpr and "feature_group_count=1" in mapped_jaxpr
+    assert mapped_jaxpr.count("cond[") >= 4
+    with pytest.raises(ValueError, match="'vmap' or 'map'"):
+        agent.seed_loop("pmap")
+
+
 def _conv_count(config, batch):
     s = agent.init(jax.random.PRNGKey(0), OBS, A, config)
     return str(jax.make_jaxpr(agent.update)(s, batch, jax.random.PRNGKey(0))).count("conv_general_dilated"), s

@@ -110,8 +110,8 @@ def test_sampling_is_uniform_over_valid_entries():
     mask = np.asarray(replay.valid_mask(buf)).reshape(-1)
     n_valid = mask.sum()
     draws = 40000
-    logits = jnp.where(jnp.asarray(mask), 0.0, -jnp.inf)
-    flat = np.asarray(jax.random.categorical(jax.random.PRNGKey(0), logits, shape=(draws,)))
+    env, slot = replay.sample_indices(buf, jax.random.PRNGKey(0), draws)
+    flat = np.asarray(env) * buf.capacity_per_env + np.asarray(slot)
     counts = np.bincount(flat, minlength=mask.size)
     assert counts[~mask].sum() == 0
     expected = draws / n_valid

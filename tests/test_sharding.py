@@ -32,11 +32,13 @@ def test_four_sharded_seeds_match_unsharded(tmp_path):
     for key in set(a) - STATIC:
         if key == "train_return" and a[key] == b[key]:
             continue
-        # XLA compiles the partitioned program differently, so values agree to rounding that the
-        # updates and 125-step eval episodes amplify (seen after 5 updates: entropy 0.2%,
+        # Each device runs the one-seed program (shard_map), compiled differently from the
+        # four-seed one, so values agree to rounding that the updates and 125-step eval episodes amplify (seen after 5 updates: entropy 0.2%,
         # eval return 0.7%), not bit for bit. Mixed or swapped seeds differ by far more (below).
-        np.testing.assert_allclose(np.asarray(a[key], float), np.asarray(b[key], float), rtol=2e-2,
-                                   atol=1e-5, err_msg=key)
+        # Metrics that cross zero (alpha_loss) get an absolute tolerance at the same 2% of their scale.
+        want = np.asarray(b[key], float)
+        np.testing.assert_allclose(np.asarray(a[key], float), want, rtol=2e-2,
+                                   atol=max(1e-5, 2e-2 * float(np.max(np.abs(want)))), err_msg=key)
     assert float(np.max(np.abs(a["critic_loss"]))) > 0  # updates did run
     # The seeds themselves differ well beyond that tolerance, so a mix-up would be caught.
     entropy = np.asarray(b["entropy"])

@@ -200,3 +200,43 @@ def vmap_seeds(fn=update):
         axes = seed_axes(states)
         return jax.vmap(fn, in_axes=(axes, 0, 0), out_axes=(axes, 0))(states, batches, keys)
     return wrapped
+
+
+def map_seeds(fn=update):
+    """`fn(state, batch, key)` run seed after seed with `lax.map`; same contract as `vmap_seeds`.
+
+    Under `vmap` every conv of a seed-batched network becomes one grouped convolution
+    (`feature_group_count` = seeds), whose gradient kernels are much slower on GPUs than
+    `seeds` ordinary ones. `lax.map` keeps each seed's update exactly the single-seed
+    program; the shared counter `step` is broadcast in and taken back out.
+    """
+    @functools.wraps(fn)
+    def wrapped(states, batches, keys):
+        seeds = keys.shape[0]
+        stepped = states.replace(step=jnp.broadcast_to(states.step, (seeds,)))
+        new, out = jax.lax.map(lambda xs: fn(*xs), (stepped, batches, keys))
+        return new.replace(step=new.step[0]), out
+    return wrapped
+
+
+def seed_loop(kind: str, fn=update):
+    """`vmap_seeds(fn)` or `map_seeds(fn)` by name ('vmap' | 'map')."""
+    if kind not in ("vmap", "map"):
+        raise ValueError(f"seed loop must be 'vmap' or 'map', got {kind!r}")
+    return vmap_seeds(fn) if kind == "vmap" else map_seeds(fn)
+
+
+def act_seeds(kind: str = "map", deterministic: bool = False):
+    """`act` over seeds: `(states, obs (S, ..., H, W, C), keys (S,)) -> actions (S, ..., A)`."""
+    if kind not in ("vmap", "map"):
+        raise ValueError(f"seed loop must be 'vmap' or 'map', got {kind!r}")
+
+    def one(state, obs, key):
+        return act(state, obs, key, deterministic)
+
+    def wrapped(states, obs, keys):
+        if kind == "vmap":
+            return jax.vmap(one, in_axes=(seed_axes(states), 0, 0))(states, obs, keys)
+        stepped = states.replace(step=jnp.broadcast_to(states.step, (keys.shape[0],)))
+        return jax.lax.map(lambda xs: one(*xs), (stepped, obs, keys))
+    return wrapped

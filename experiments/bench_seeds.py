@@ -1,0 +1,135 @@
+"""Several seeds on one device: ms per lockstep update of all seeds, `vmap` vs `lax.map`, and
+the replay sampler's cost.
+
+    python experiments/bench_seeds.py [--seeds 3] [--batch 512] [--dtypes bfloat16] [--loops vmap map]
+
+`vmap` over seeds turns every conv into a grouped conv (one group per seed); `lax.map`
+runs the single-seed program once per seed. One timed call is a jitted `lax.scan` over
+`transfer_every` updates (the full schedule, like bench_update.py). The sampler rows time
+drawing `batch` transitions per seed from buffers of `--capacity` transitions (8 envs):
+the binary-search sampler in `replay.sample_indices` vs a masked `jax.random.categorical`.
+Writes JSON (default bench_results/bench_seeds.json).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--batch", type=int, default=512)
+    p.add_argument("--dtypes", nargs="+", default=["bfloat16"], choices=["float32", "bfloat16"])
+    p.add_argument("--loops", nargs="+", default=["vmap", "map"], choices=["vmap", "map"])
+    p.add_argument("--size", type=int, default=84)
+    p.add_argument("--capacity", type=int, default=100_000)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--hidden-dim", type=int, default=1024)
+    p.add_argument("--out", default="bench_results/bench_seeds.json")
+    return p.parse_args(argv)
+
+
+def _time(fn, *args, repeats):
+    import jax
+    import numpy as np
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), first, out
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    import jax
+    import jax.numpy as jnp
+
+    from cibc_jax import agent, replay
+
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind}; jax {jax.__version__}", flush=True)
+    s, b, a = args.seeds, args.batch, 6
+    obs_shape = (args.size, args.size, 9)
+    rows = []
+
+    def save():
+        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(dict(device=f"{device.platform} {device.device_kind}", jax=jax.__version__, seeds=s,
+                           batch=b, rows=rows, date=time.strftime("%Y-%m-%d")), f, indent=1)
+
+    k = jax.random.split(jax.random.PRNGKey(0), 4)
+    batches = dict(obs=jax.random.randint(k[0], (s, b) + obs_shape, 0, 256).astype(jnp.uint8),
+                   next_obs=jax.random.randint(k[1], (s, b) + obs_shape, 0, 256).astype(jnp.uint8),
+                   action=jax.random.uniform(k[2], (s, b, a), minval=-1, maxval=1),
+                   reward=jax.random.uniform(k[3], (s, b)), terminal=jnp.zeros((s, b)))
+    for dtype in args.dtypes:
+        config = agent.AgentConfig(hidden_dim=args.hidden_dim, compute_dtype=dtype)
+        for loop in args.loops:
+            states = agent.init_seeds(jax.random.split(jax.random.PRNGKey(1), s), obs_shape, a, config)
+            step = agent.seed_loop(loop)
+            cycle = config.transfer_every
+
+            @jax.jit
+            def run(states, key):
+                def body(st, kk):
+                    st, m = step(st, batches, jax.random.split(kk, s))
+                    return st, m["critic_loss"]
+                return jax.lax.scan(body, states, jax.random.split(key, cycle))
+
+            sec, first, _ = _time(run, states, jax.random.PRNGKey(2), repeats=args.repeats)
+            ms = 1e3 * sec / cycle
+            rows.append(dict(kind="update", loop=loop, dtype=dtype, seeds=s, batch=b, ms_per_update_all_seeds=ms,
+                             ms_per_seed=ms / s, compile_plus_first_s=first))
+            print(f"update {loop:4s} {dtype:9s} S={s} B={b}: {ms:8.3f} ms for all seeds "
+                  f"({ms / s:.3f} ms/seed; compile {first:.0f}s)", flush=True)
+            save()
+
+    # Sampling from per-seed buffers of `capacity` transitions over 8 envs.
+    n_envs = 8
+    buf = replay.init(args.capacity, n_envs, (args.size, args.size, 3), a, 3, 500)
+    frame = jnp.zeros((n_envs, args.size, args.size, 3), jnp.uint8)
+    buf = replay.start_episodes(buf, frame)
+
+    @jax.jit
+    def fill(buf):  # 600 steps of 8 envs (episodes of 500), the rest of the capacity empty
+        def body(bb, t):
+            last = jnp.full((n_envs,), t % 500 == 499)
+            return replay.insert(bb, jnp.zeros((n_envs, a)), jnp.ones((n_envs,)), frame, last & False, last,
+                                 frame), None
+        return jax.lax.scan(body, buf, jnp.arange(600))[0]
+
+    buffers = jax.tree.map(lambda x: jnp.stack([x] * s), fill(buf))
+    keys = jax.random.split(jax.random.PRNGKey(5), s)
+
+    @jax.jit
+    def binary(buffers, keys):
+        return jax.vmap(lambda bb, kk: replay.sample(bb, kk, b))(buffers, keys)
+
+    @jax.jit
+    def categorical(buffers, keys):
+        def one(bb, kk):
+            logits = jnp.where(replay.valid_mask(bb).reshape(-1), 0.0, -jnp.inf)
+            flat = jax.random.categorical(kk, logits, shape=(b,))
+            return replay.gather(bb, *jnp.divmod(flat, bb.capacity_per_env))
+        return jax.vmap(one)(buffers, keys)
+
+    for name, fn in (("binary_search", binary), ("categorical", categorical)):
+        sec, first, _ = _time(fn, buffers, keys, repeats=max(args.repeats, 10))
+        rows.append(dict(kind="sample", sampler=name, seeds=s, batch=b, capacity=args.capacity,
+                         ms_all_seeds=1e3 * sec, compile_plus_first_s=first))
+        print(f"sample {name:13s} S={s} B={b} capacity {args.capacity}: {1e3 * sec:8.3f} ms", flush=True)
+        save()
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
