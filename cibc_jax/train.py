@@ -383,7 +383,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
         for chunk in range(start_chunk, end_chunk):
             t0 = time.perf_counter()
             carry, summary = chunk_fn(carry)
-            summary = jax.device_get(summary)
+            summary = _to_host(summary)
             seconds = time.perf_counter() - t0
             frames = (chunk + 1) * frames_per_chunk
             _check_finite(summary, run)
@@ -398,10 +398,12 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
             if due_eval or chunk + 1 == d.n_chunks:
                 # Keyed by the chunk index, so a resumed run evaluates exactly as an uninterrupted one.
                 keys = jax.random.split(jax.random.fold_in(eval_key, chunk + 1), cfg.seeds * cfg.eval_episodes)
-                returns, video = evaluate(carry.agents, keys)
+                t1 = time.perf_counter()
+                returns, video = _to_host(evaluate(carry.agents, keys))
                 video = video[0]
                 last_eval = np.asarray(returns)
                 row["eval_return"] = _jsonable(last_eval)
+                row["eval_seconds"] = time.perf_counter() - t1
                 run.log(row)
                 rows.append(row)
                 artefacts.learning_curve(out)
@@ -421,6 +423,14 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
     if end_chunk == d.n_chunks:
         artefacts.transfer_grid(os.path.join(out, "transfer.png"), carry, cfg, d)
     return rows
+
+
+def _to_host(tree):
+    """Device values -> numpy; across processes (multi-host) every process gets all seeds."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
 
 
 def _check_finite(summary: dict, run: Run) -> None:

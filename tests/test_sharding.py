@@ -10,7 +10,7 @@ import pytest
 from cibc_jax import train as T
 
 HERE = os.path.dirname(__file__)
-STATIC = {"seconds", "fps_per_seed"}
+STATIC = {"seconds", "fps_per_seed", "eval_seconds"}  # timings
 
 
 def _run(devices, out):

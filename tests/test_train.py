@@ -14,7 +14,7 @@ TINY = T.TrainConfig(task="cartpole_balance", frames=2048, seeds=2, num_envs=2, 
                      eval_episodes=2, ckpt_every=1024, chunk_frames=1024, height=32, width=32,
                      agent=AgentConfig(hidden_dim=64, transfer_channels=8, transfer_every=10,
                                        encoder_adv_every=10))
-STATIC = {"seconds", "fps_per_seed"}
+STATIC = {"seconds", "fps_per_seed", "eval_seconds"}  # timings
 
 
 @pytest.fixture(scope="module")
