@@ -15,7 +15,10 @@ import sys
 
 
 def summarise(run_dir: str) -> dict:
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: {path} not found; is {run_dir} a run directory?")
+    with open(path) as f:
         rows = [json.loads(line) for line in f if line.strip()]
     if not rows:
         raise SystemExit(f"error: {run_dir}/metrics.jsonl has no rows")
