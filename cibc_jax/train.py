@@ -202,10 +202,16 @@ def seed_specs(carry: Carry):
     return jax.tree.map(lambda leaf: PartitionSpec("seed") if leaf.ndim else PartitionSpec(), carry)
 
 
+def seed_mesh(devices: list):
+    """The 1-D 'seed' mesh over `devices` that seeds are split along."""
+    from jax.sharding import Mesh
+    return Mesh(np.asarray(devices), ("seed",))
+
+
 def seed_shardings(carry: Carry, devices: list):
-    """`seed_specs` as NamedShardings over a 1-D 'seed' mesh of `devices`."""
-    from jax.sharding import Mesh, NamedSharding
-    mesh = Mesh(np.asarray(devices), ("seed",))
+    """`seed_specs` as NamedShardings over the `seed_mesh` of `devices`."""
+    from jax.sharding import NamedSharding
+    mesh = seed_mesh(devices)
     return jax.tree.map(lambda spec: NamedSharding(mesh, spec), seed_specs(carry))
 
 
@@ -217,10 +223,8 @@ def per_device(make, cfg: TrainConfig, d: Derived, devices: list, in_specs, out_
     """
     if len(devices) == 1:
         return jax.jit(make(cfg, d, cfg.seeds), donate_argnums=donate)
-    from jax.sharding import Mesh
-    mesh = Mesh(np.asarray(devices), ("seed",))
     local = make(cfg, d, cfg.seeds // len(devices))
-    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False),
+    return jax.jit(jax.shard_map(local, mesh=seed_mesh(devices), in_specs=in_specs, out_specs=out_specs, check_vma=False),
                    donate_argnums=donate)
 
 
@@ -369,7 +373,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, progress: bool = Tru
     carry = jax.device_put(carry, seed_shardings(carry, used))
     specs, by_seed = seed_specs(carry), PartitionSpec("seed")
     chunk_fn = per_device(make_chunk, cfg, d, used, (specs,), (specs, by_seed), donate=0)
-    evaluate = per_device(make_eval, cfg, d, used, (seed_specs(carry.agents), by_seed), (by_seed, by_seed))
+    evaluate = per_device(make_eval, cfg, d, used, (specs.agents, by_seed), (by_seed, by_seed))
     accelerator = jax.devices()[0].platform != "cpu"
     if not accelerator:
         print("note: no accelerator found, running on CPU; this is slow. Shorten the run with --frames.",

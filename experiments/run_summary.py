@@ -13,13 +13,14 @@ import json
 import os
 import sys
 
+from cibc_jax import artefacts
+
 
 def summarise(run_dir: str) -> dict:
     path = os.path.join(run_dir, "metrics.jsonl")
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path} not found; is {run_dir} a run directory?")
-    with open(path) as f:
-        rows = [json.loads(line) for line in f if line.strip()]
+    rows = artefacts.read_metrics(run_dir)
     if not rows:
         raise SystemExit(f"error: {run_dir}/metrics.jsonl has no rows")
     with open(os.path.join(run_dir, "config.json")) as f:

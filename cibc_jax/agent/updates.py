@@ -202,6 +202,16 @@ def vmap_seeds(fn=update):
     return wrapped
 
 
+def _check_loop(kind: str) -> None:
+    if kind not in ("vmap", "map"):
+        raise ValueError(f"seed loop must be 'vmap' or 'map', got {kind!r}")
+
+
+def _steps_per_seed(states: AgentState, seeds: int) -> AgentState:
+    """The shared counter `step` broadcast to one per seed, for a `lax.map` over seeds."""
+    return states.replace(step=jnp.broadcast_to(states.step, (seeds,)))
+
+
 def map_seeds(fn=update):
     """`fn(state, batch, key)` run seed after seed with `lax.map`; same contract as `vmap_seeds`.
 
@@ -212,24 +222,20 @@ def map_seeds(fn=update):
     """
     @functools.wraps(fn)
     def wrapped(states, batches, keys):
-        seeds = keys.shape[0]
-        stepped = states.replace(step=jnp.broadcast_to(states.step, (seeds,)))
-        new, out = jax.lax.map(lambda xs: fn(*xs), (stepped, batches, keys))
+        new, out = jax.lax.map(lambda xs: fn(*xs), (_steps_per_seed(states, keys.shape[0]), batches, keys))
         return new.replace(step=new.step[0]), out
     return wrapped
 
 
 def seed_loop(kind: str, fn=update):
     """`vmap_seeds(fn)` or `map_seeds(fn)` by name ('vmap' | 'map')."""
-    if kind not in ("vmap", "map"):
-        raise ValueError(f"seed loop must be 'vmap' or 'map', got {kind!r}")
+    _check_loop(kind)
     return vmap_seeds(fn) if kind == "vmap" else map_seeds(fn)
 
 
 def act_seeds(kind: str = "map", deterministic: bool = False):
     """`act` over seeds: `(states, obs (S, ..., H, W, C), keys (S,)) -> actions (S, ..., A)`."""
-    if kind not in ("vmap", "map"):
-        raise ValueError(f"seed loop must be 'vmap' or 'map', got {kind!r}")
+    _check_loop(kind)
 
     def one(state, obs, key):
         return act(state, obs, key, deterministic)
@@ -237,6 +243,5 @@ def act_seeds(kind: str = "map", deterministic: bool = False):
     def wrapped(states, obs, keys):
         if kind == "vmap":
             return jax.vmap(one, in_axes=(seed_axes(states), 0, 0))(states, obs, keys)
-        stepped = states.replace(step=jnp.broadcast_to(states.step, (keys.shape[0],)))
-        return jax.lax.map(lambda xs: one(*xs), (stepped, obs, keys))
+        return jax.lax.map(lambda xs: one(*xs), (_steps_per_seed(states, keys.shape[0]), obs, keys))
     return wrapped
