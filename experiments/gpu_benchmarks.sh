@@ -18,10 +18,10 @@ echo "== $(date -u +%T) $(python3 -c 'import jax; d=jax.devices()[0]; print(d.de
 if [ -n "$before" ]; then
   echo "== $(date -u +%T) bench_update (before: $before)"
   PYTHONPATH="$before:${PYTHONPATH:-}" timeout 150 python3 "$before/experiments/bench_update.py" --batch 512 \
-    --dtypes bfloat16 --variants baseline full --out "$out/update_before.json" 2>&1 | quiet
+    --dtypes bfloat16 --variants ${VARIANTS:-baseline full} --out "$out/update_before.json" 2>&1 | quiet
 fi
 echo "== $(date -u +%T) bench_update"
-timeout 150 python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 --variants baseline full \
+timeout 150 python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 --variants ${VARIANTS:-baseline full} \
   --out "$out/update_after.json" 2>&1 | quiet
 echo "== $(date -u +%T) bench_train"
 timeout ${TRAIN_SECONDS:-330} python3 "$here/bench_train.py" --bf16 --iterations 20 --mode time \
