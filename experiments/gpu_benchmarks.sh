@@ -20,13 +20,15 @@ if [ -n "$before" ]; then
   PYTHONPATH="$before:${PYTHONPATH:-}" timeout 150 python3 "$before/experiments/bench_update.py" --batch 512 \
     --dtypes bfloat16 --variants ${VARIANTS:-baseline full} --out "$out/update_before.json" 2>&1 | quiet
 fi
-echo "== $(date -u +%T) bench_update"
+[ "${SKIP_UPDATE:-0}" = 1 ] || { echo "== $(date -u +%T) bench_update"
 timeout 150 python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 --variants ${VARIANTS:-baseline full} \
-  --out "$out/update_after.json" 2>&1 | quiet
+  --out "$out/update_after.json" 2>&1 | quiet; }
 echo "== $(date -u +%T) bench_train"
 timeout ${TRAIN_SECONDS:-330} python3 "$here/bench_train.py" --bf16 --iterations 20 --mode time \
-  --configs ${CONFIGS:-1x20 1x50 3x20 3x20:vmap:patches} --profile /tmp/cibc_profile \
+  --configs ${CONFIGS:-1x20 1x50 3x20 3x20:vmap:patches} ${PROFILE---profile /tmp/cibc_profile} \
   --out "$out/bench_train.json" 2>&1 | quiet
-python3 "$here/profile_summary.py" /tmp/cibc_profile --top 30 > "$out/profile.txt" 2>&1
-head -35 "$out/profile.txt"
+if [ -d /tmp/cibc_profile ]; then
+  python3 "$here/profile_summary.py" /tmp/cibc_profile --top 30 > "$out/profile.txt" 2>&1
+  head -35 "$out/profile.txt"
+fi
 echo "== $(date -u +%T) done"

@@ -6,7 +6,7 @@
 #
 # 1. experiments/gpu_benchmarks.sh (update before/after, bench_train configs, profile summary);
 # 2. DrQ-v2 on the same card (needs .drqv2, a measuring tool outside the project), steady frames/s;
-# 3. walker_walk 100k frames, full CIBC, 3 seeds x 20 envs, bf16: the first results record, with
+# 3. walker_walk 100k frames, full CIBC, RUN_SEEDS (3) seeds x 20 envs, bf16: the first results record, with
 #    run_summary and curve.png.
 # Everything lands in RESULTS_DIR as soon as it exists; each watching command copies it to $OUT.
 set -u
@@ -31,7 +31,7 @@ if [ -d .drqv2/src ] && [ "${SKIP_DRQ:-0}" != 1 ]; then
 fi
 run=runs/walker_walk_100k_full
 stamp "train $run"
-timeout ${RUN_SECONDS:-900} python3 -m cibc_jax.train --task walker_walk --frames 100000 --seeds 3 --num-envs 20 \
+timeout ${RUN_SECONDS:-900} python3 -m cibc_jax.train --task walker_walk --frames 100000 --seeds ${RUN_SEEDS:-3} --num-envs 20 \
   --bf16 --out $run --no-progress ${RUN_ARGS:-} > "$res/train.log" 2>&1
 echo "train exit $?"
 rec="$res/walker_walk/full_100k"; mkdir -p "$rec"
