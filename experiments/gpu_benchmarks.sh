@@ -26,7 +26,7 @@ timeout 150 python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 --vari
 echo "== $(date -u +%T) bench_train"
 timeout ${TRAIN_SECONDS:-330} python3 "$here/bench_train.py" --bf16 --iterations 20 --mode time \
   --configs ${CONFIGS:-1x20 1x50 3x20 3x20:vmap:patches} ${PROFILE---profile /tmp/cibc_profile} \
-  --out "$out/bench_train.json" 2>&1 | quiet
+  ${BENCH_ARGS:-} --out "$out/bench_train.json" 2>&1 | quiet
 if [ -d /tmp/cibc_profile ]; then
   python3 "$here/profile_summary.py" /tmp/cibc_profile --top 30 > "$out/profile.txt" 2>&1
   head -35 "$out/profile.txt"
