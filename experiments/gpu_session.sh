@@ -7,7 +7,9 @@
 # 1. experiments/gpu_benchmarks.sh (update before/after, bench_train configs, profile summary);
 # 2. DrQ-v2 on the same card (needs .drqv2, a measuring tool outside the project), steady frames/s;
 # 3. walker_walk 100k frames, full CIBC, RUN_SEEDS (3) seeds x 20 envs, bf16: the first results record, with
-#    run_summary and curve.png.
+#    run_summary and curve.png. 20 envs per seed is not the protocol's default (1): the record's
+#    setting says so, and the speed issue asks for the same run at the default beside it before
+#    20 envs may be called equivalent (results_table keeps the two settings apart).
 # Everything lands in RESULTS_DIR as soon as it exists; each watching command copies it to $OUT.
 set -u
 res=${1:?usage: gpu_session.sh RESULTS_DIR [BEFORE_DIR]}; before=${2:-}
