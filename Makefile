@@ -14,8 +14,8 @@ PYTEST  = $(PY) -m pytest -q -n $(WORKERS) --dist loadfile tests
 help:
 	@echo "make setup              create $(VENV) and install cibc_jax[dev] (pinned by constraints.txt)"
 	@echo "make train TASK=walker_walk [ARGS='--frames 100000 --seeds 3']   train; --help lists every flag"
-	@echo "make test               the whole test suite (what CI runs; ~17 min on 2 CPU cores, cold)"
-	@echo "make test-fast          the tests under ~10 s each (~3 min on 2 CPU cores, cold)"
+	@echo "make test               the whole test suite (what CI runs; ~17.5 min on 2 CPU cores, cold)"
+	@echo "make test-fast          the tests under ~10 s each (~2.5 min on 2 CPU cores, cold)"
 	@echo "make bench              env, update, seed-loop and training benchmarks; JSON in bench_results/"
 
 $(STAMP): pyproject.toml constraints.txt
