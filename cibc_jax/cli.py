@@ -45,8 +45,6 @@ def _add_fields(group, klass) -> None:
             from cibc_jax.envs.tasks import TASKS
             kwargs.update(choices=TASKS, metavar="TASK")
             kwargs["help"] = f"one of: {', '.join(TASKS)} (default: {default})"
-        elif field.name == "seed_loop":
-            kwargs["choices"] = ("map", "vmap")
         elif field.name == "style_alpha":
             kwargs["type"] = _style_alpha
         elif typing.get_origin(hint) is typing.Literal:
@@ -94,21 +92,12 @@ def config_from_flags(given: dict, base: TrainConfig | None = None) -> TrainConf
     return dataclasses.replace(base, agent=agent, **{k: v for k, v in given.items() if k not in agent_names})
 
 
-def _devices(text: str | None):
-    if text in (None, "all"):
-        return "all"
-    if text.isdigit() and int(text) > 0:
-        return int(text)
-    raise ConfigError(f"--devices must be 'all' or a positive count, got {text!r}")
-
-
 def main(argv=None) -> int:
     from cibc_jax import runner, stopping
 
     parser = build_parser()
     args = vars(parser.parse_args(argv))
     try:
-        devices = _devices(args.get("devices"))
         if "resume" in args:
             out = args["resume"]
             saved = rd.RunDir(out).read_config()
@@ -121,7 +110,7 @@ def main(argv=None) -> int:
             cfg = config_from_flags(args)
             out = args.get("out") or os.path.join("runs", cfg.task)
         result = runner.train(cfg, out, resume="resume" in args, progress=args.get("progress", True),
-                              devices=devices, overwrite=args.get("overwrite", False))
+                              devices=args.get("devices", "all"), overwrite=args.get("overwrite", False))
     except (ConfigError, rd.RunDirError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from typing import Literal
 
 
@@ -37,6 +38,14 @@ def _choice(obj, name, choices):
     value = getattr(obj, name)
     if value not in choices:
         raise ConfigError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
+def _literal_choices(obj):
+    """Every field typed `Literal[...]` holds one of its values (the type is the one list of choices)."""
+    hints = typing.get_type_hints(type(obj))
+    for field in dataclasses.fields(obj):
+        if typing.get_origin(hints[field.name]) is Literal:
+            _choice(obj, field.name, typing.get_args(hints[field.name]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,9 +104,7 @@ class AgentConfig:
                 raise ConfigError(f"{name} must be in (0, 1], got {getattr(self, name)}")
         if not self.log_std_min < self.log_std_max:
             raise ConfigError(f"log_std_min {self.log_std_min} must be below log_std_max {self.log_std_max}")
-        _choice(self, "augment", ("none", "shift"))
-        _choice(self, "compute_dtype", ("float32", "bfloat16"))
-        _choice(self, "conv_impl", ("xla", "patches"))
+        _literal_choices(self)
         if self.style_alpha != "uniform":
             try:
                 ok = 0.0 < float(self.style_alpha) <= 1.0
@@ -138,7 +145,7 @@ class TrainConfig:
     frame_stack: int = _f(3, "frames stacked into one observation")
     action_repeat: int = _f(0, "agent step = this many control steps; 0: the task's default")
     seed: int = _f(0, "base PRNG seed")
-    seed_loop: str = _f("map", "how one device runs its seeds: 'map' (one after another) or 'vmap'")
+    seed_loop: Literal["map", "vmap"] = _f("map", "how one device runs its seeds: 'map' (one after another) or 'vmap'")
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
 
     def __post_init__(self):
@@ -155,7 +162,7 @@ class TrainConfig:
             if getattr(self, name) < smallest:
                 raise ConfigError(f"{name} must be >= {smallest} (the encoder's {self.agent.num_conv_layers} "
                                   f"3x3 convs need it), got {getattr(self, name)}")
-        _choice(self, "seed_loop", ("map", "vmap"))
+        _literal_choices(self)
         repeat = self.resolved_action_repeat
         from cibc_jax.envs.env import EPISODE_CONTROL_STEPS
         if EPISODE_CONTROL_STEPS % repeat:

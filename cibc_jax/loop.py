@@ -124,19 +124,13 @@ def _empty_stats(metric_shapes: dict, seeds_here: int) -> Stats:
 
 def reset_stats(carry: Carry) -> Carry:
     """The carry with its statistics zeroed (after the host has logged them)."""
-    stats = carry.stats
-    return carry.replace(stats=stats.replace(
-        metric_sums=jax.tree.map(jnp.zeros_like, stats.metric_sums),
-        metric_counts=jax.tree.map(jnp.zeros_like, stats.metric_counts),
-        update_iterations=jnp.zeros_like(stats.update_iterations), return_sum=jnp.zeros_like(stats.return_sum),
-        episodes=jnp.zeros_like(stats.episodes), physics_finite=jnp.ones_like(stats.physics_finite)))
+    zeroed = jax.tree.map(jnp.zeros_like, carry.stats)
+    return carry.replace(stats=zeroed.replace(physics_finite=jnp.ones_like(carry.stats.physics_finite)))
 
 
 def metric_shapes(agent, states, batch_shapes: dict, key) -> dict:
     """The update's metric names and shapes for one seed (without running it)."""
-    single = jax.tree.map(lambda a, x: x[0] if a == 0 else x, agent.shared_axes(states), states,
-                          is_leaf=lambda a: a is None)
-    return jax.eval_shape(agent.update, single, batch_shapes, key)[1]
+    return jax.eval_shape(agent.update, seeds.first_seed(states, agent.shared_axes(states)), batch_shapes, key)[1]
 
 
 def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
@@ -155,17 +149,12 @@ def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed:
     buffers = jax.vmap(lambda f: replay.start_episodes(buffer, f))(obs[:, :n_train, ..., -3:])
 
     frames = env.observation_shape[:2] + (3,)
-    batch = {"obs": jax.ShapeDtypeStruct((layout.batch_size,) + env.observation_shape, jnp.uint8),
-             "next_obs": jax.ShapeDtypeStruct((layout.batch_size,) + env.observation_shape, jnp.uint8),
-             "action": jax.ShapeDtypeStruct((layout.batch_size, env.action_size), jnp.float32),
-             "reward": jax.ShapeDtypeStruct((layout.batch_size,), jnp.float32),
-             "terminal": jax.ShapeDtypeStruct((layout.batch_size,), jnp.float32)}
+    # The batch `update` will see: the replay sampler's output, shapes only.
+    batch = jax.eval_shape(lambda b, k: replay.sample(b, k, layout.batch_size), buffer, root)
     batch = {k: v for k, v in batch.items() if k in agent.batch_keys}
     names = metric_shapes(agent, agents, batch, root)
     n_cohorts, n_eval, n_evals = layout.cohorts, layout.eval_episodes, len(layout.eval_iterations)
-    axes = agent.shared_axes(agents)
-    per_seed_agents = jax.tree.map(lambda a, x: x if a == 0 else jnp.broadcast_to(x, (n_seeds,) + jnp.shape(x)),
-                                   axes, agents, is_leaf=lambda a: a is None)
+    per_seed_agents = seeds.broadcast_shared(agents, agent.shared_axes(agents), n_seeds)
     evals = Evals(policy=jax.tree.map(lambda x: jnp.repeat(x[:, None], n_cohorts, axis=1), per_seed_agents),
                   index=jnp.full((n_seeds, n_cohorts), -1, jnp.int32), restarting=jnp.zeros((n_seeds, n_cohorts), bool),
                   ended=jnp.ones((n_seeds, n_cohorts, n_eval), bool), returns=jnp.zeros((n_seeds, n_cohorts, n_eval)),
@@ -310,8 +299,7 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
         def start(args):
             evals, env_rng = args
             slot = position % n_cohorts
-            frozen = jax.tree.map(lambda a, x: x if a == 0 else jnp.broadcast_to(x, (n_seeds,) + jnp.shape(x)),
-                                  agent.shared_axes(agents), agents, is_leaf=lambda a: a is None)
+            frozen = seeds.broadcast_shared(agents, agent.shared_axes(agents), n_seeds)
             policy = jax.tree.map(lambda store, x: store.at[:, slot].set(x), evals.policy, frozen)
             rngs = jax.vmap(lambda kk: jax.random.split(jax.random.fold_in(kk, position), n_eval))(carry.eval_key)
             rng_by_seed = by_seed(env_rng)

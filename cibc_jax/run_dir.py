@@ -52,7 +52,7 @@ def named(tree: Any) -> tuple[dict, dict]:
     for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
         parts = [_key_name(p) for p in path]
         if _size(leaf) == 0:
-            empty["/".join(parts)] = [list(np.shape(leaf)), str(np.dtype(leaf.dtype))]
+            empty[_leaf_name(path)] = [list(np.shape(leaf)), str(np.dtype(leaf.dtype))]
             continue
         node = arrays
         for part in parts[:-1]:
@@ -71,6 +71,11 @@ def _key_name(entry) -> str:
         if hasattr(entry, attr):
             return str(getattr(entry, attr))
     return str(entry)
+
+
+def _leaf_name(path) -> str:
+    """A leaf's checkpoint name: its pytree path's field/key names joined by '/'."""
+    return "/".join(_key_name(p) for p in path)
 
 
 def _flat(tree: dict, prefix: str = "") -> dict:
@@ -171,16 +176,11 @@ class RunDir:
         self._write_atomic(self.file(CONFIG), json.dumps(cfg.to_dict(), indent=1) + "\n")
 
     def read_config(self) -> TrainConfig:
-        path = self.file(CONFIG)
-        if not os.path.isfile(path):
-            raise RunDirError(f"{self.path} has no {CONFIG}; is it a run directory?")
+        raw = read_config_json(self.path)
         try:
-            with open(path) as f:
-                return TrainConfig.from_dict(json.load(f))
-        except json.JSONDecodeError as err:
-            raise RunDirError(f"{path} is not valid JSON (line {err.lineno}): {err.msg}") from None
+            return TrainConfig.from_dict(raw)
         except (ConfigError, TypeError) as err:
-            raise RunDirError(f"{path}: {err}") from None
+            raise RunDirError(f"{self.file(CONFIG)}: {err}") from None
 
     def check_config(self, cfg: TrainConfig) -> None:
         """`cfg` must be the config this run was started with."""
@@ -341,8 +341,8 @@ class RunDir:
         leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
         values = []
         for key_path, leaf in leaves:
-            name = "/".join(_key_name(p) for p in key_path)
-            values.append(np.zeros(np.shape(leaf), leaf.dtype) if _size(leaf) == 0 else restored[name])
+            values.append(np.zeros(np.shape(leaf), leaf.dtype) if _size(leaf) == 0
+                          else restored[_leaf_name(key_path)])
         return jax.tree_util.tree_unflatten(treedef, values)
 
     # ------------------------------------------------------------------ helpers
@@ -386,5 +386,8 @@ def read_config_json(run_dir: str) -> dict:
     path = os.path.join(run_dir, CONFIG)
     if not os.path.isfile(path):
         raise RunDirError(f"{run_dir} has no {CONFIG}; is it a run directory?")
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as err:
+        raise RunDirError(f"{path} is not valid JSON (line {err.lineno}): {err.msg}") from None

@@ -231,6 +231,7 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                            frames=schedule.frames(iteration), checkpoint=checkpoint)
     warm_end = -(-cfg.init_steps // cfg.num_envs) - 1  # the first iteration that updates
     logged = {r["eval"] for r in run.read_rows("eval")}
+    device_label = f"{used[0].platform} {used[0].device_kind}" + (f" x{len(used)}" if len(used) > 1 else "")
     rows, last_eval, estimate, size = [], None, None, 1
     interval_start, interval_iteration, projected = time.perf_counter(), iteration, False
     bar = _Progress(schedule.frames(schedule.total_iterations), schedule.frames(iteration), progress)
@@ -281,8 +282,7 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                 now = time.perf_counter()
                 row = train_row(stats, iteration, schedule, now - interval_start,
                                 (iteration - interval_iteration) * schedule.frames_per_iteration)
-                row["device"] = f"{used[0].platform} {used[0].device_kind}" + (
-                    f" x{len(used)}" if len(used) > 1 else "")
+                row["device"] = device_label
                 check_finite(stats, checkpoint)
                 new_rows.insert(0, row)
                 carry = reset_stats(carry)
@@ -312,8 +312,7 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
 def _final_artefacts(cfg: TrainConfig, agent, env, carry, run: rd.RunDir) -> None:
     evals = _to_host(carry.evals)
     artefacts.video(run.file(rd.VIDEO), np.asarray(evals.video)[0], env.control_timestep * env.action_repeat)
-    first = jax.tree.map(lambda a, x: x[0] if a == 0 else x, agent.shared_axes(carry.agents),
-                         _to_host(carry.agents), is_leaf=lambda a: a is None)
+    first = seeds.first_seed(_to_host(carry.agents), agent.shared_axes(carry.agents))
     obs = np.asarray(_to_host(carry.env_state.obs))[:4]
     columns = {name: np.asarray(image) for name, image in agent.artefact_images(first, jnp.asarray(obs)).items()}
     artefacts.transfer_grid(run.file(rd.TRANSFER), obs, columns)

@@ -43,9 +43,15 @@ def unshare(states, axes):
     return jax.tree.map(lambda a, x: x if a == 0 else x[0], axes, states, is_leaf=lambda a: a is None)
 
 
-def _broadcast_shared(states, axes, seeds: int):
+def broadcast_shared(states, axes, seeds: int):
+    """Every leaf with a seed axis: the shared (None) leaves of `axes` broadcast to `seeds` copies."""
     return jax.tree.map(lambda a, x: x if a == 0 else jnp.broadcast_to(x, (seeds,) + jnp.shape(x)),
                         axes, states, is_leaf=lambda a: a is None)
+
+
+def first_seed(states, axes):
+    """Seed 0's state alone: per-seed leaves indexed at 0, shared leaves as they are."""
+    return jax.tree.map(lambda a, x: x[0] if a == 0 else x, axes, states, is_leaf=lambda a: a is None)
 
 
 def over_seeds(kind: str, fn: Callable, shared_axes: Callable) -> Callable:
@@ -61,18 +67,23 @@ def over_seeds(kind: str, fn: Callable, shared_axes: Callable) -> Callable:
         if kind == "vmap":
             return jax.vmap(fn, in_axes=(axes,) + (0,) * len(args), out_axes=0)(states, *args)
         seeds = jax.tree.leaves(args)[0].shape[0]
-        return jax.lax.map(lambda xs: fn(*xs), (_broadcast_shared(states, axes, seeds),) + tuple(args))
+        return jax.lax.map(lambda xs: fn(*xs), (broadcast_shared(states, axes, seeds),) + tuple(args))
     return wrapped
 
 
-def update_seeds(kind: str, agent) -> Callable:
-    """`agent.update` over seeds: `(states, batches, keys) -> (states, metrics per seed)`."""
-    run = over_seeds(kind, agent.update, agent.shared_axes)
+def _learning_over_seeds(kind: str, agent, fn: Callable) -> Callable:
+    """`fn(state, batches, keys) -> (state, metrics)` over seeds, shared leaves kept unbatched."""
+    run = over_seeds(kind, fn, agent.shared_axes)
 
     def wrapped(states, batches, keys):
         new, metrics = run(states, batches, keys)
         return unshare(new, agent.shared_axes(states)), metrics
     return wrapped
+
+
+def update_seeds(kind: str, agent) -> Callable:
+    """`agent.update` over seeds: `(states, batches, keys) -> (states, metrics per seed)`."""
+    return _learning_over_seeds(kind, agent, agent.update)
 
 
 def update_many_seeds(kind: str, agent, block: int) -> Callable:
@@ -83,12 +94,7 @@ def update_many_seeds(kind: str, agent, block: int) -> Callable:
     else:
         def many(state, batches, keys):
             return jax.lax.scan(lambda s, xs: agent.update(s, *xs), state, (batches, keys))
-    run = over_seeds(kind, many, agent.shared_axes)
-
-    def wrapped(states, batches, keys):
-        new, metrics = run(states, batches, keys)
-        return unshare(new, agent.shared_axes(states)), metrics
-    return wrapped
+    return _learning_over_seeds(kind, agent, many)
 
 
 def act_seeds(kind: str, agent, deterministic: bool = False) -> Callable:
@@ -102,13 +108,12 @@ def resolve_devices(devices: str | int, seeds: int, available: Sequence | None =
     """The devices to shard seeds over: 'all' (the most that divide the seeds) or a count,
     which must divide the seeds (no padding: a padded seed would cost a device for nothing)."""
     available = list(jax.devices() if available is None else available)
-    automatic = devices in ("all", 0, None)
-    if not automatic:
-        try:
-            devices = int(devices)
-        except (TypeError, ValueError):
-            raise ConfigError(f"devices must be 'all' or a positive count, got {devices!r}") from None
-        if not 1 <= devices <= len(available):
+    if devices not in ("all", None):
+        count = int(devices) if str(devices).isdigit() else 0
+        if count < 1:
+            raise ConfigError(f"--devices must be 'all' or a positive count, got {devices!r}")
+        devices = count
+        if devices > len(available):
             raise ConfigError(f"devices {devices}: {len(available)} device(s) available")
         if seeds % devices:
             raise ConfigError(f"seeds {seeds} do not divide over {devices} devices; "

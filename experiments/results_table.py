@@ -74,8 +74,7 @@ def find_records(root: str) -> list[Record]:
         dirs.sort()
         if rd.CONFIG not in files or rd.METRICS not in files:
             continue
-        with open(os.path.join(here, rd.CONFIG)) as f:
-            cfg = json.load(f)
+        cfg = rd.read_config_json(here)
         evals = {r["frames"]: r["eval_return"] for r in rd.read_rows(here, "eval")}
         device = None
         summary = os.path.join(here, "run_summary.json")
@@ -85,6 +84,15 @@ def find_records(root: str) -> list[Record]:
         cpu = os.path.relpath(here, root).split(os.sep)[0] == "cpu"
         records.append(Record(here, cfg["task"], variant_of(cfg), setting_of(cfg), cpu, evals, device))
     return records
+
+
+def random_policy(root: str, task: str, cpu: bool) -> dict | None:
+    """The random-policy record (experiments/random_policy.py's JSON) beside a task's records, if any."""
+    path = os.path.join(root, "cpu" if cpu else "", task, "random.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
 
 
 def pooled(records: list[Record], frames: int) -> np.ndarray:
@@ -114,11 +122,12 @@ def gpu_table(records: list[Record]) -> list[str]:
         lines += [f"### {frames // 1000}k frames", "",
                   "| task | setting | " + " | ".join(f"CIBC {v}" for v in VARIANTS) + " | CURL (published) | "
                   "SAC+AE (published) |", "|---" * (4 + len(VARIANTS)) + "|"]
-        keys = sorted({(t, s) for (t, s), by in groups(records).items()
+        grouped = groups(records)
+        keys = sorted({(t, s) for (t, s), by in grouped.items()
                        if any(pooled(rs, frames).size for rs in by.values())}
                       | {(t, "—") for (t, f) in PUBLISHED if f == frames})
         for task, setting in keys:
-            by_variant = groups(records).get((task, setting), {})
+            by_variant = grouped.get((task, setting), {})
             if setting == "—" and any(t == task and s != "—" for t, s in keys):
                 continue  # the task has records; their row carries the published numbers
             ours = [cell(pooled(by_variant.get(v, []), frames)) for v in VARIANTS]
@@ -133,14 +142,10 @@ def gpu_table(records: list[Record]) -> list[str]:
 def cpu_table(records: list[Record], root: str) -> list[str]:
     lines = ["| task | setting | variant | frames | eval return | random policy |", "|---|---|---|---:|---|---|"]
     for (task, setting), by in sorted(groups(records).items()):
+        rnd = random_policy(root, task, cpu=True)
+        random_cell = f"{rnd['mean']:.0f} ± {rnd['ci95']:.0f} ({rnd['episodes']} episodes)" if rnd else "—"
         for variant, rs in sorted(by.items()):
             frames = max(f for r in rs for f in r.evals) if any(r.evals for r in rs) else None
-            random_cell = "—"
-            random_path = os.path.join(root, "cpu", task, "random.json")
-            if os.path.isfile(random_path):
-                with open(random_path) as f:
-                    rnd = json.load(f)
-                random_cell = f"{rnd['mean']:.0f} ± {rnd['ci95']:.0f} ({rnd['episodes']} episodes)"
             lines.append(f"| {task} | {setting} | {variant} | {frames or '—'} | "
                          f"{cell(pooled(rs, frames)) if frames else '—'} | {random_cell} |")
     return lines
@@ -183,11 +188,8 @@ def build(root: str, out: str, plots: str | None) -> str:
             by_task.setdefault((r.task, r.cpu), []).append(r)
         for (task, cpu_scale), rs in sorted(by_task.items()):
             name = f"{task}{'_cpu' if cpu_scale else ''}.png"
-            references = {}
-            random_path = os.path.join(root, "cpu" if cpu_scale else "", task, "random.json")
-            if os.path.isfile(random_path):
-                with open(random_path) as f:
-                    references["random policy"] = json.load(f)["mean"]
+            rnd = random_policy(root, task, cpu_scale)
+            references = {"random policy": rnd["mean"]} if rnd else {}
             artefacts.plot_runs([r.path for r in rs], os.path.join(plots, name),
                                 labels=[f"{r.variant} ({r.setting})" for r in rs],
                                 title=f"{task}{' (CPU-scale)' if cpu_scale else ''}", references=references)

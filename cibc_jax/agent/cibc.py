@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +33,7 @@ class CIBC:
     @property
     def update_block(self) -> int:
         """`update_many` takes blocks of this many updates (the actor/target period)."""
-        return math.lcm(self.config.actor_update_every, self.config.target_update_every)
+        return updates.block_size(self.config)
 
     def update_many(self, state, batches, keys):
         return updates.update_many(state, batches, keys)

@@ -213,6 +213,11 @@ def update(state: AgentState, batch: dict, key: jax.Array) -> tuple[AgentState, 
     return scheduled_update(state, batch, key)
 
 
+def block_size(config) -> int:
+    """L = lcm(actor_update_every, target_update_every): the period of the actor/target schedule."""
+    return math.lcm(config.actor_update_every, config.target_update_every)
+
+
 def update_many(state: AgentState, batches: dict, keys: jax.Array) -> tuple[AgentState, dict]:
     """`len(keys)` updates in a row (batches stacked on a leading axis); metrics stacked likewise.
 
@@ -223,7 +228,7 @@ def update_many(state: AgentState, batches: dict, keys: jax.Array) -> tuple[Agen
     """
     config = state.config
     count = keys.shape[0]
-    block = math.lcm(config.actor_update_every, config.target_update_every)
+    block = block_size(config)
     if count % block:
         return jax.lax.scan(lambda s, xs: update(s, *xs), state, (batches, keys))
 
