@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
-# One GPU session's whole measurement plan, in the order the speed issue gives, started detached so
-# that it outlives the 10-minute command limit (see .whl/detach.sh):
+# The whole GPU measurement plan in one script, in priority order (docs/BENCHMARKS.md). Its steps'
+# time limits add up to about 30 minutes (it has not run on a GPU yet); where commands are
+# time-limited, start it detached (setsid/nohup) and watch RESULTS_DIR:
 #
 #   bash experiments/gpu_session.sh RESULTS_DIR [BEFORE_DIR]
 #
 # 1. experiments/gpu_benchmarks.sh (update before/after, bench_train configs, profile summary);
-# 2. DrQ-v2 on the same card (needs .drqv2, a measuring tool outside the project), steady frames/s;
+# 2. DrQ-v2 on the same card, steady frames/s (only where .drqv2/src holds a copy of
+#    facebookresearch/drqv2 with its dependencies installed: a measuring tool, not part of the project);
 # 3. walker_walk 100k frames, full CIBC, RUN_SEEDS (3) seeds x 20 envs, bf16: the first results record, with
 #    run_summary and curve.png. 20 envs per seed is not the protocol's default (1): the record's
-#    setting says so, and the speed issue asks for the same run at the default beside it before
-#    20 envs may be called equivalent (results_table keeps the two settings apart).
-# Everything lands in RESULTS_DIR as soon as it exists; each watching command copies it to $OUT.
+#    setting says so, and 20 envs may be called equivalent only once the same run at the default
+#    has been recorded beside it (results_table keeps the two settings apart).
+# Everything lands in RESULTS_DIR as soon as it exists.
 set -u
 res=${1:?usage: gpu_session.sh RESULTS_DIR [BEFORE_DIR]}; before=${2:-}
 mkdir -p "$res"
