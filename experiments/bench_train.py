@@ -176,32 +176,36 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
     train_state = jax.tree.map(lambda x: x.reshape((s, layout.envs_per_seed) + x.shape[1:])[:, :num_envs].reshape(
         (s * num_envs,) + x.shape[1:]), carry.env_state)
 
-    def scan(fn, init):
-        return jax.jit(lambda c: jax.lax.scan(lambda cc, _: (fn(cc), None), c, length=reps)[0])
+    def scan(fn):
+        """`fn(carry, *operands) -> carry` scanned `reps` times, jitted: `(carry, *operands) -> carry`.
+        Operands are arguments, not captured constants (the replay buffer alone is gigabytes)."""
+        return jax.jit(lambda c, *ops: jax.lax.scan(lambda cc, _: (fn(cc, *ops), None), c, length=reps)[0])
 
     def consume(x):  # a float that depends on every output, so nothing is optimised away
         return sum(jnp.sum(leaf.astype(jnp.float32)) for leaf in jax.tree.leaves(x))
 
+    zeros_actions = lambda n: jnp.zeros((n, env.action_size))  # noqa: E731
+    batch = jax.vmap(lambda b, q: replay.sample(b, q, cfg.batch_size))(carry.buffers, keys)
+    # name -> (fn(carry, *operands), initial carry, operands)
     stages = {
         # Inputs depend on the running sum, so XLA cannot hoist the work out of the scan.
-        "act (policy, training envs)": (scan(lambda acc: acc + consume(act(
-            carry.agents, obs + (acc > 1e30).astype(obs.dtype), keys)), jnp.zeros(())), jnp.zeros(())),
-        "env step (training envs)": (scan(lambda st: batched_train.step(st, jnp.zeros((s * num_envs, env.action_size))),
-                                          train_state), train_state),
-        "env step (training + eval envs)": (scan(lambda st: batched_all.step(
-            st, jnp.zeros((s * layout.envs_per_seed, env.action_size))), carry.env_state), carry.env_state),
-        "insert": (scan(lambda b: jax.vmap(replay.insert)(
+        "act (policy, training envs)": (lambda acc, agents, o, k: acc + consume(act(
+            agents, o + (acc > 1e30).astype(o.dtype), k)), jnp.zeros(()), (carry.agents, obs, keys)),
+        "env step (training envs)": (lambda st, a: batched_train.step(st, a), train_state,
+                                     (zeros_actions(s * num_envs),)),
+        "env step (training + eval envs)": (lambda st, a: batched_all.step(st, a), carry.env_state,
+                                            (zeros_actions(s * layout.envs_per_seed),)),
+        "insert": (lambda b, o: jax.vmap(replay.insert)(
             b, jnp.zeros((s, num_envs, env.action_size)), jnp.zeros((s, num_envs)),
-            obs[..., -3:], jnp.zeros((s, num_envs), bool), jnp.zeros((s, num_envs), bool), obs[..., -3:]),
-            carry.buffers), carry.buffers),
-        "sample": (scan(lambda acc: acc + consume(jax.vmap(lambda b, q: replay.sample(b, q, cfg.batch_size))(
-            carry.buffers, keys + acc.astype(keys.dtype))), jnp.zeros(())), jnp.zeros(())),
+            o[..., -3:], jnp.zeros((s, num_envs), bool), jnp.zeros((s, num_envs), bool), o[..., -3:]),
+            carry.buffers, (obs,)),
+        "sample": (lambda acc, buffers, k: acc + consume(jax.vmap(lambda b, q: replay.sample(b, q, cfg.batch_size))(
+            buffers, k + acc.astype(k.dtype))), jnp.zeros(()), (carry.buffers, keys)),
+        "one update per seed": (lambda st, bb, k: update_seeds(st, bb, k)[0], carry.agents, (batch, keys)),
     }
-    batch = jax.vmap(lambda b, q: replay.sample(b, q, cfg.batch_size))(carry.buffers, keys)
-    stages["one update per seed"] = (scan(lambda st: update_seeds(st, batch, keys)[0], carry.agents), carry.agents)
     per_iteration_count = {"one update per seed": schedule.updates_per_iteration}
-    for stage, (fn, init) in stages.items():
-        sec, first, _ = timing.time_call(fn, init, repeats=3)
+    for stage, (fn, init, operands) in stages.items():
+        sec, first, _ = timing.time_call(scan(fn), init, *operands, repeats=3)
         ms = 1e3 * sec / reps
         times = per_iteration_count.get(stage, 1)
         rows.append(dict(kind="stage", config=name, stage=stage, ms_per_call=ms, calls_per_iteration=times,

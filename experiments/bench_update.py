@@ -3,10 +3,11 @@
     python experiments/bench_update.py [--batch 256 512] [--variants baseline style content full]
                                        [--dtypes float32 bfloat16] [--cycles 2]
 
-One timed call is `CIBC.update_many` over `transfer_every` (T_s = 100) updates on random
-84x84x9 uint8 batches (walker's 6-dim actions), as the training loop runs them, so the
+One timed call is `CIBC.update_many` over `transfer_every` (T_s = 100) updates, each on its
+own random 84x84x9 uint8 batch passed as an argument (walker's 6-dim actions), as the training loop runs them, so the
 style/content/adversarial steps that run once per cycle are included at their real rate. Warmed up first; the
-median over `--repeats` calls is reported. Writes JSON (default bench_results/bench_update.json).
+median over `--repeats` calls is reported. With an older checkout first on PYTHONPATH (one
+without `update_many`) it times that code's `agent.update` the same way, for before/after figures. Writes JSON (default bench_results/bench_update.json).
 """
 from __future__ import annotations
 
@@ -35,45 +36,70 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def random_batches(key, count: int, batch: int, obs_shape, action_size: int) -> dict:
+    """`count` replay-like batches stacked on a leading axis (uint8 pixels, walker-like actions)."""
+    import jax
+    import jax.numpy as jnp
+
+    k = jax.random.split(key, 4)
+    shape = (count, batch)
+    return dict(obs=jax.random.randint(k[0], shape + tuple(obs_shape), 0, 256, jnp.int32).astype(jnp.uint8),
+                next_obs=jax.random.randint(k[1], shape + tuple(obs_shape), 0, 256, jnp.int32).astype(jnp.uint8),
+                action=jax.random.uniform(k[2], shape + (action_size,), minval=-1, maxval=1),
+                reward=jax.random.uniform(k[3], shape), terminal=jnp.zeros(shape))
+
+
+def cycle_function(agent_module, config):
+    """`run(state, batches, keys) -> (state, critic losses)`: one schedule cycle of updates.
+
+    Everything it reads is an argument (nothing captured as a constant of the compiled
+    program). Through `CIBC.update_many` where the package has it (as the training loop runs
+    updates), else a scan of `agent.update` (older checkouts, for before/after figures)."""
+    import jax
+
+    cibc = getattr(agent_module, "CIBC", None)
+    if cibc is not None and hasattr(cibc(config), "update_many"):
+        many = cibc(config).update_many
+    else:
+        def many(state, batches, keys):
+            return jax.lax.scan(lambda s, xs: agent_module.update(s, *xs), state, (batches, keys))
+
+    def run(state, batches, keys):
+        state, metrics = many(state, batches, keys)
+        return state, metrics["critic_loss"]
+    return run
+
+
 def main(argv=None):
     args = parse_args(argv)
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from cibc_jax import agent
 
-    print(f"device: {timing.device_label()}; jax {jax.__version__}", flush=True)
+    print(f"device: {timing.device_label()}; jax {jax.__version__}; package {os.path.dirname(agent.__file__)}",
+          flush=True)
     obs_shape = (args.size, args.size, 3 * args.frame_stack)
     rows = []
     for b in args.batch:
-        k = jax.random.split(jax.random.PRNGKey(0), 4)
-        batch = dict(obs=jax.random.randint(k[0], (b,) + obs_shape, 0, 256).astype(jnp.uint8),
-                     next_obs=jax.random.randint(k[1], (b,) + obs_shape, 0, 256).astype(jnp.uint8),
-                     action=jax.random.uniform(k[2], (b, args.action_size), minval=-1, maxval=1),
-                     reward=jax.random.uniform(k[3], (b,)), terminal=jnp.zeros((b,)))
         for dtype in args.dtypes:
             for variant in args.variants:
                 config = agent.AgentConfig(hidden_dim=args.hidden_dim, compute_dtype=dtype, **VARIANTS[variant])
                 state = agent.init(jax.random.PRNGKey(1), obs_shape, args.action_size, config)
                 cycle = config.transfer_every
-                # Every update of one schedule cycle, as the training loop runs them (`update_many`).
-                batches = jax.tree.map(lambda x: jnp.broadcast_to(x, (cycle,) + x.shape), batch)
-
-                @jax.jit
-                def run(carry):  # (state, last losses) -> (state, losses): the state is carried call to call
-                    s, m = agent.CIBC(config).update_many(carry[0], batches,
-                                                          jax.random.split(jax.random.PRNGKey(3), cycle))
-                    return s, m["critic_loss"]
-
-                sec, compile_s, (state, losses) = timing.time_call(run, (state, jnp.zeros(cycle)),
-                                                                   repeats=args.repeats, donate=True)
+                # Every update of one schedule cycle, each on its own batch, as the loop runs them.
+                batches = random_batches(jax.random.PRNGKey(0), cycle, b, obs_shape, args.action_size)
+                keys = jax.random.split(jax.random.PRNGKey(3), cycle)
+                run = jax.jit(cycle_function(agent, config), donate_argnums=0)
+                sec, compile_s, (state, losses) = timing.time_call(
+                    lambda carry: run(carry[0], batches, keys), (state, None), repeats=args.repeats, donate=True)
+                del batches
                 ms = 1e3 * sec / cycle
                 rows.append(dict(batch=b, dtype=dtype, variant=variant, ms_per_update=ms,
                                  compile_plus_first_s=compile_s, updates_per_cycle=cycle,
                                  finite=bool(np.isfinite(np.asarray(losses)).all())))
                 print(f"B={b:4d} {dtype:9s} {variant:9s} {ms:8.3f} ms/update (compile {compile_s:.0f}s)", flush=True)
-                timing.save(args.out, dict(obs_shape=obs_shape, rows=rows))
+                timing.save(args.out, dict(obs_shape=obs_shape, package=os.path.dirname(agent.__file__), rows=rows))
     print(f"wrote {args.out}")
 
 

@@ -47,6 +47,32 @@ def cost(fn, *args) -> dict:
     return {"flops": float(analysis.get("flops", 0.0)), "bytes": float(analysis.get("bytes accessed", 0.0))}
 
 
+def captured_constant_bytes(fn, *args) -> int:
+    """Bytes of the arrays `jax.jit(fn)` would capture as constants when traced with `args`.
+
+    Arrays that a jitted function closes over become constants of the compiled program: they
+    are copied into it and slow lowering down (JAX warns past JAX_CAPTURED_CONSTANTS_WARN_BYTES).
+    Benchmarks and the training program pass their data as arguments; tests check this."""
+    import jax
+    import jax.extend.core
+    import numpy as np
+
+    def walk(jaxpr, seen):
+        total = 0
+        for const in jaxpr.consts:
+            if id(const) not in seen:
+                seen.add(id(const))
+                total += int(np.asarray(const).nbytes) if hasattr(const, "shape") else 0
+        for eqn in jaxpr.jaxpr.eqns:
+            for param in eqn.params.values():
+                for sub in (param if isinstance(param, (tuple, list)) else (param,)):
+                    if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                        total += walk(sub, seen)
+        return total
+
+    return walk(jax.jit(fn).trace(*args).jaxpr, set())
+
+
 def save(path: str, payload: dict) -> None:
     import jax
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)

@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# One GPU slot of a few minutes: the device measurements in priority order, each figure written
+# to RES the moment it exists, so a slot that ends early still leaves everything before it.
+#
+#   STEPS="update train before stages drq" bash experiments/gpu_slot.sh RES
+#
+# Start it detached (`.whl/detach.sh NAME SECONDS -- bash experiments/gpu_slot.sh RES`) and copy
+# RES out at the end of every command (`experiments/gpu_pack.sh RES OUT`). Steps:
+#   update   bench_update of this checkout: ms/update at B=512 bf16, SAC base and full CIBC
+#   train    a real walker_walk run (TRAIN_ARGS; default 1 seed x 20 envs, 40k frames, bf16),
+#            then run_summary's breakdown and the curve (partial if the slot ends first)
+#   before   bench_update of the checkout in .before (an older commit's cibc_jax), same card
+#   stages   bench_train: compile apart from steady state, the per-stage breakdown, a profile
+#   drq      DrQ-v2 (the authors' PyTorch code in .drqv2, not part of the project) on the card
+#   env      bench_env for hopper and quadruped
+# JAX's persistent compilation cache is JAX_CACHE (default .jax_cache_gpu): carry it to the next
+# machine with the same jax, jaxlib and card and the programs load instead of compiling.
+set -u
+res=${1:?usage: gpu_slot.sh RES}
+mkdir -p "$res"
+export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-$PWD/.jax_cache_gpu}
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
+here=$(cd "$(dirname "$0")" && pwd)
+quiet() { grep -v -i "failed to import warp" || true; }
+stamp() { echo "== $(date -u +%T) $*" | tee -a "$res/slot.log"; }
+stamp "slot start: ${STEPS:=update train before stages drq}"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >> "$res/slot.log" 2>&1
+python3 -c 'import jax, flax, optax, mujoco; print("jax", jax.__version__, jax.devices()[0].device_kind,
+"flax", flax.__version__, "optax", optax.__version__, "mujoco", mujoco.__version__)' >> "$res/slot.log" 2>&1
+ls "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | wc -l | sed 's/^/compilation cache entries at start: /' >> "$res/slot.log"
+
+step_update() {
+  timeout ${UPDATE_SECONDS:-200} python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 \
+    --variants baseline full --out "$res/update_after.json" 2>&1 | quiet | tee "$res/update_after.txt"
+}
+step_before() {
+  [ -d .before/cibc_jax ] || { echo "no .before/cibc_jax: skipped"; return; }
+  PYTHONPATH="$PWD/.before:${PYTHONPATH:-}" timeout ${BEFORE_SECONDS:-150} python3 "$here/bench_update.py" \
+    --batch 512 --dtypes bfloat16 --variants baseline full --out "$res/update_before.json" 2>&1 | quiet \
+    | tee "$res/update_before.txt"
+}
+step_train() {
+  local run=runs/slot_train
+  rm -rf "$run"
+  # Copies the run's rows to RES after every chunk, so a slot that ends early keeps a partial record.
+  ( while sleep 10; do cp "$run/config.json" "$run/metrics.jsonl" "$res/" 2>/dev/null; done ) & local copier=$!
+  timeout ${TRAIN_SECONDS:-330} python3 -m cibc_jax.train --task walker_walk --no-progress --out "$run" \
+    ${TRAIN_ARGS:---frames 40000 --num-envs 20 --bf16 --eval-every 10000} 2>&1 | quiet > "$res/train.log"
+  echo "train exit ${PIPESTATUS[0]}" >> "$res/train.log"
+  kill $copier 2>/dev/null
+  cp "$run/config.json" "$run/metrics.jsonl" "$res/" 2>/dev/null
+  python3 "$here/run_summary.py" "$run" --json "$res/run_summary.json" > "$res/run_summary.txt" 2>&1
+  python3 "$here/plot.py" "$run" --out "$res/curve.png" >> "$res/run_summary.txt" 2>&1
+  tail -n 4 "$res/train.log"; cat "$res/run_summary.txt"
+}
+step_stages() {
+  timeout ${STAGES_SECONDS:-300} python3 "$here/bench_train.py" --bf16 --iterations 20 --mode time \
+    --configs ${CONFIGS:-1x20} ${PROFILE---profile /tmp/cibc_profile} --out "$res/bench_train.json" 2>&1 | quiet \
+    | tee "$res/bench_train.txt"
+  [ -d /tmp/cibc_profile ] && python3 "$here/profile_summary.py" /tmp/cibc_profile --top 30 > "$res/profile.txt" 2>&1
+}
+step_drq() {
+  [ -d .drqv2/src ] || { echo "no .drqv2: skipped"; return; }
+  for f in .drqv2/gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+  local extra=; python3 -c 'import yaml,packaging,typing_extensions,cloudpickle' 2>/dev/null || extra='.drqv2/whl/fallback/*.whl'
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site_drq \
+    .drqv2/whl/*.whl $extra
+  ( cd .drqv2/src && PYTHONPATH=/tmp/site_drq:$PYTHONPATH MUJOCO_GL=egl PYOPENGL_PLATFORM=egl \
+      timeout ${DRQ_SECONDS:-240} python3 train.py task@_global_=walker_walk num_train_frames=${DRQ_FRAMES:-30000} \
+      eval_every_frames=null save_video=false save_train_video=false use_tb=false replay_buffer_num_workers=4 \
+      hydra.run.dir=exp_local/walker_walk > "$res/drq_log.txt" 2>&1
+    cp exp_local/walker_walk/train.csv "$res/drq_train.csv" )
+  python3 -c "import csv,json;r=list(csv.DictReader(open('$res/drq_train.csv')));f=[float(x['fps']) for x in r[1:]];print(json.dumps(dict(rows=len(r),steady_fps=sum(f)/max(1,len(f)))))" \
+    | tee "$res/drq_summary.json"
+}
+step_env() {
+  timeout ${ENV_SECONDS:-200} python3 "$here/bench_env.py" --tasks hopper_hop quadruped_run --envs 1 16 256 1024 \
+    --steps 10 --out "$res/bench_env.json" 2>&1 | quiet | tee "$res/bench_env.txt"
+}
+
+for step in $STEPS; do
+  stamp "$step"
+  "step_$step" >> "$res/slot.log" 2>&1
+done
+stamp "slot done"
