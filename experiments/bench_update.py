@@ -77,8 +77,8 @@ def main(argv=None):
 
     from cibc_jax import agent
 
-    print(f"device: {timing.device_label()}; jax {jax.__version__}; package {os.path.dirname(agent.__file__)}",
-          flush=True)
+    package = os.path.relpath(os.path.dirname(os.path.dirname(agent.__file__)))  # which checkout is timed
+    print(f"device: {timing.device_label()}; jax {jax.__version__}; package {package}", flush=True)
     obs_shape = (args.size, args.size, 3 * args.frame_stack)
     rows = []
     for b in args.batch:
@@ -99,7 +99,7 @@ def main(argv=None):
                                  compile_plus_first_s=compile_s, updates_per_cycle=cycle,
                                  finite=bool(np.isfinite(np.asarray(losses)).all())))
                 print(f"B={b:4d} {dtype:9s} {variant:9s} {ms:8.3f} ms/update (compile {compile_s:.0f}s)", flush=True)
-                timing.save(args.out, dict(obs_shape=obs_shape, package=os.path.dirname(agent.__file__), rows=rows))
+                timing.save(args.out, dict(obs_shape=obs_shape, package=package, rows=rows))
     print(f"wrote {args.out}")
 
 

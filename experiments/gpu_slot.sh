@@ -17,7 +17,7 @@
 # machine with the same jax, jaxlib and card and the programs load instead of compiling.
 set -u
 res=${1:?usage: gpu_slot.sh RES}
-mkdir -p "$res"
+mkdir -p "$res"; res=$(cd "$res" && pwd)   # absolute: steps change directory
 export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-$PWD/.jax_cache_gpu}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
 here=$(cd "$(dirname "$0")" && pwd)
