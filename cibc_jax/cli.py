@@ -1,9 +1,11 @@
 """`python -m cibc_jax.train`: flags built from the config dataclasses, and the only place that exits.
 
-Every `TrainConfig` and `AgentConfig` field is a flag (`--batch-size`, `--critic-lr`, booleans
-as `--style/--no-style`); defaults and help come from the dataclasses. Library errors are
-typed exceptions; here each becomes one `error:` line and an exit code (2: bad input,
-1: training failed, 128 + N: stopped by signal N).
+Every `TrainConfig` field, every field of each base agent's config (`--agent sac`: SACConfig)
+and every `CIBCConfig` field is a flag (`--batch-size`, `--critic-lr`, booleans as
+`--style/--no-style`); defaults and help come from the dataclasses. `--cibc/--no-cibc` wraps the
+base agent in CIBC or not (default: on for sac, the paper's agent). Library errors are typed
+exceptions; here each becomes one `error:` line and an exit code (2: bad input, 1: training
+failed, 128 + N: stopped by signal N).
 """
 from __future__ import annotations
 
@@ -14,9 +16,19 @@ import sys
 import typing
 
 from cibc_jax import run_dir as rd
-from cibc_jax.config import AgentConfig, ConfigError, TrainConfig, differences
+from cibc_jax.config import AGENT_CONFIGS, CIBCConfig, ConfigError, TrainConfig, differences
 
 _RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16")
+_CHOICE_FLAGS = ("agent", "cibc")
+
+
+def _fields(klass) -> set[str]:
+    return {f.name for f in dataclasses.fields(klass)}
+
+
+def default_cibc(agent: str) -> bool:
+    """CIBC is on by default for SAC (the paper's agent), off for the other bases."""
+    return agent == "sac"
 
 
 def _flag(name: str) -> str:
@@ -32,13 +44,25 @@ def _style_alpha(text: str):
         raise argparse.ArgumentTypeError(f"'uniform' or a number in (0, 1], got {text!r}") from None
 
 
-def _add_fields(group, klass) -> None:
+def _default(klass, name: str):
+    field = {f.name: f for f in dataclasses.fields(klass)}[name]
+    return field.default if field.default is not dataclasses.MISSING else field.default_factory()
+
+
+def _add_fields(group, klass, skip=(), shared_with: dict | None = None) -> None:
+    """A flag per field of `klass`; `shared_with` maps the agent names to their config classes
+    when several agents may have the field (its help then names each agent's default)."""
     hints = typing.get_type_hints(klass)
     for field in dataclasses.fields(klass):
-        if field.name == "agent":
+        if field.name in ("agent", "cibc") or field.name in skip:
             continue
-        default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-        text = f"{field.metadata.get('help', '')} (default: {default})"
+        default = _default(klass, field.name)
+        owners = {n: k for n, k in (shared_with or {}).items() if field.name in _fields(k)}
+        if len(owners) > 1:
+            shown = ", ".join(f"{_default(k, field.name)} for {n}" for n, k in owners.items())
+        else:
+            shown = f"{default}" + (f"; --agent {next(iter(owners))} only" if owners and len(shared_with) > 1 else "")
+        text = f"{field.metadata.get('help', '')} (default: {shown})"
         kwargs = dict(dest=field.name, help=text)
         hint = hints[field.name]
         if field.name == "task":
@@ -71,7 +95,19 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--size", type=int, help="image height and width (sets --height and --width)")
     run.add_argument("--bf16", action="store_true", help="same as --compute-dtype bfloat16")
     _add_fields(p.add_argument_group("training (TrainConfig)"), TrainConfig)
-    _add_fields(p.add_argument_group("agent (AgentConfig)"), AgentConfig)
+    agents = p.add_argument_group("agent")
+    agents.add_argument("--agent", choices=list(AGENT_CONFIGS),
+                        help="the base algorithm (default: sac)")
+    agents.add_argument("--cibc", action=argparse.BooleanOptionalAction,
+                        help="wrap the base agent in CIBC's transfer networks and adversarial encoder loss "
+                             "(default: on for sac, off for the others)")
+    seen: set[str] = set()
+    for name, klass in AGENT_CONFIGS.items():  # a field several agents share is one flag
+        _add_fields(p.add_argument_group(f"agent {name} ({klass.__name__})"), klass, skip=seen,
+                    shared_with=AGENT_CONFIGS)
+        seen |= _fields(klass)
+    _add_fields(p.add_argument_group("CIBC (CIBCConfig): the transfer networks and the adversarial encoder loss"),
+                CIBCConfig)
     return p
 
 
@@ -86,10 +122,27 @@ def config_from_flags(given: dict, base: TrainConfig | None = None) -> TrainConf
         given["compute_dtype"] = "bfloat16"
     for name in _RUN_FLAGS:
         given.pop(name, None)
-    base = base or TrainConfig(**{k: v for k, v in given.items() if k == "task"})
-    agent_names = {f.name for f in dataclasses.fields(AgentConfig)}
-    agent = dataclasses.replace(base.agent, **{k: v for k, v in given.items() if k in agent_names})
-    return dataclasses.replace(base, agent=agent, **{k: v for k, v in given.items() if k not in agent_names})
+    agent = given.pop("agent", base.agent_name if base else "sac")
+    if base is None:
+        base = TrainConfig(**{k: v for k, v in given.items() if k == "task"},
+                           agent=AGENT_CONFIGS[agent](), cibc=CIBCConfig() if default_cibc(agent) else None)
+    elif agent != base.agent_name:
+        base = dataclasses.replace(base, agent=AGENT_CONFIGS[agent]())
+    use_cibc = given.pop("cibc", base.cibc is not None if agent == base.agent_name else default_cibc(agent))
+    train_names, agent_names, cibc_names = _fields(TrainConfig), _fields(AGENT_CONFIGS[agent]), _fields(CIBCConfig)
+    for name in given:
+        if name not in train_names | agent_names | cibc_names:
+            users = [n for n, k in AGENT_CONFIGS.items() if name in _fields(k)]
+            raise ConfigError(f"{_flag(name)} does not apply to --agent {agent} (it is an option of "
+                              f"--agent {'/'.join(users)})")
+        if name in cibc_names and not use_cibc:
+            raise ConfigError(f"{_flag(name)} is a CIBC option, and CIBC is off for this run; add --cibc")
+    agent_cfg = dataclasses.replace(base.agent, **{k: v for k, v in given.items() if k in agent_names})
+    cibc = None
+    if use_cibc:
+        cibc = dataclasses.replace(base.cibc or CIBCConfig(), **{k: v for k, v in given.items() if k in cibc_names})
+    train = {k: v for k, v in given.items() if k in train_names and k not in agent_names | cibc_names}
+    return dataclasses.replace(base, agent=agent_cfg, cibc=cibc, **train)
 
 
 def main(argv=None) -> int:

@@ -48,10 +48,16 @@ def _literal_choices(obj):
             _choice(obj, field.name, typing.get_args(hints[field.name]))
 
 
+def _unit_interval(obj, *names):
+    for name in names:
+        if not 0.0 < getattr(obj, name) <= 1.0:
+            raise ConfigError(f"{name} must be in (0, 1], got {getattr(obj, name)}")
+
+
 @dataclasses.dataclass(frozen=True)
-class AgentConfig:
-    """CIBC on SAC. Sources: CURL (Laskin et al. 2020), SAC-AE (Yarats et al. 2019),
-    SagNet (Nam et al. 2021) for the style/content modules, and the CIBC paper."""
+class SACConfig:
+    """SAC with a pixel encoder (SAC-AE's without the decoder): the base CIBC was shown on.
+    Sources: CURL (Laskin et al. 2020) and SAC-AE (Yarats et al. 2019)."""
 
     # Feature extractor G_f (SAC-AE / CURL encoder).
     num_filters: int = _f(32, "conv channels of the encoder G_f (CURL)")
@@ -64,7 +70,7 @@ class AgentConfig:
     log_std_max: float = _f(2.0, "policy log-std upper bound (CURL)")
     # Optimisation.
     critic_lr: float = _f(1e-3, "critic and encoder Adam step (CURL; 2e-4 for cheetah)")
-    actor_lr: float = _f(1e-3, "actor Adam step (CURL)")
+    actor_lr: float = _f(1e-3, "actor Adam step (CURL; 2e-4 for cheetah)")
     alpha_lr: float = _f(1e-4, "temperature Adam step (CURL)")
     alpha_beta1: float = _f(0.5, "CURL's Adam beta1 for the temperature")
     init_temperature: float = _f(0.1, "initial SAC temperature alpha (CURL)")
@@ -73,19 +79,6 @@ class AgentConfig:
     encoder_tau: float = _f(0.05, "target encoder soft-update rate (CURL)")
     actor_update_every: int = _f(2, "updates between actor/temperature steps (CURL)")
     target_update_every: int = _f(2, "updates between target soft updates (CURL)")
-    # CIBC transfer networks (our reading: small SAME-padded conv nets, obs -> obs-shaped map).
-    style: bool = _f(True, "the style transfer network G_fs and its losses (off: ablation, paper Fig. 4)")
-    content: bool = _f(True, "the content transfer network G_fc and its losses (off: ablation, paper Fig. 4)")
-    transfer_channels: int = _f(32, "conv channels of G_fs / G_fc (our reading, docs/DESIGN.md)")
-    transfer_layers: int = _f(3, "3x3 SAME conv layers of G_fs / G_fc")
-    style_lr: float = _f(1e-3, "lambda_s, gradient-ascent step size of G_fs")
-    content_lr: float = _f(1e-3, "lambda_c, gradient-descent step size of G_fc")
-    transfer_every: int = _f(100, "T_s (the paper found 100 works)")
-    encoder_adv_every: int = _f(100, "T_e (our default: with the transfer update)")
-    adv_style_weight: float = _f(0.1, "lambda_1, weight of the style adversarial loss (SagNet)")
-    adv_content_weight: float = _f(0.1, "lambda_2, weight of the content adversarial loss")
-    style_alpha: float | Literal["uniform"] = _f("uniform", "SR mixing: SagNet samples U(0, 1) per sample")
-    norm_eps: float = _f(1e-5, "epsilon inside the sqrt of SR/CR's std (eqs. 2-6, 10)")
     # Options.
     augment: Literal["none", "shift"] = _f("none", "image augmentation of replay batches: none or DrQ's random shift")
     shift_pad: int = _f(4, "random-shift padding in pixels (DrQ)")
@@ -94,17 +87,50 @@ class AgentConfig:
 
     def __post_init__(self):
         _at_least(self, 1, "num_filters", "num_conv_layers", "feature_dim", "hidden_dim",
-                  "transfer_channels", "transfer_layers", "actor_update_every", "target_update_every",
-                  "transfer_every", "encoder_adv_every")
-        _at_least(self, 0, "hidden_layers", "shift_pad", "adv_style_weight", "adv_content_weight")
-        _positive(self, "critic_lr", "actor_lr", "alpha_lr", "style_lr", "content_lr", "init_temperature",
-                  "norm_eps")
-        for name in ("discount", "critic_tau", "encoder_tau", "alpha_beta1"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ConfigError(f"{name} must be in (0, 1], got {getattr(self, name)}")
+                  "actor_update_every", "target_update_every")
+        _at_least(self, 0, "hidden_layers", "shift_pad")
+        _positive(self, "critic_lr", "actor_lr", "alpha_lr", "init_temperature")
+        _unit_interval(self, "discount", "critic_tau", "encoder_tau", "alpha_beta1")
         if not self.log_std_min < self.log_std_max:
             raise ConfigError(f"log_std_min {self.log_std_min} must be below log_std_max {self.log_std_max}")
         _literal_choices(self)
+
+    def min_image_size(self) -> int:
+        """The smallest image side the encoder accepts: a 3x3 stride-2 VALID conv leaves
+        floor((h - 3) / 2) + 1, and each further 3x3 VALID conv takes 2 off; at least 1 must remain."""
+        return 4 * (self.num_conv_layers - 1) + 3
+
+
+@dataclasses.dataclass(frozen=True)
+class CIBCConfig:
+    """The CIBC wrapper over a base agent: the style and content transfer networks, their InfoNCE
+    updates and the encoder's adversarial term. Sources: the CIBC paper, SagNet (Nam et al. 2021)
+    for the style/content modules, CURL for the bilinear InfoNCE."""
+
+    style: bool = _f(True, "the style transfer network G_fs (it mixes feature statistics between images, "
+                           "SR) and its losses (off: the paper's Fig. 4 ablation)")
+    content: bool = _f(True, "the content transfer network G_fc (it keeps an image's statistics and swaps "
+                             "its content, CR) and its losses (off: the paper's Fig. 4 ablation)")
+    transfer_channels: int = _f(32, "conv channels of G_fs / G_fc (our reading, docs/DESIGN.md)")
+    transfer_layers: int = _f(3, "3x3 SAME conv layers of G_fs / G_fc")
+    style_lr: float = _f(1e-3, "lambda_s, the gradient-ascent step size of the style transfer net G_fs")
+    content_lr: float = _f(1e-3, "lambda_c, the gradient-descent step size of the content transfer net G_fc")
+    transfer_every: int = _f(100, "T_s, updates between transfer-net steps (the paper found 100 works)")
+    encoder_adv_every: int = _f(100, "T_e, updates between the encoder's adversarial steps (our default: with "
+                                     "the transfer step)")
+    adv_style_weight: float = _f(0.1, "lambda_1, weight of the encoder's style adversarial loss (SagNet)")
+    adv_content_weight: float = _f(0.1, "lambda_2, weight of the encoder's content adversarial loss")
+    style_alpha: float | Literal["uniform"] = _f("uniform", "SR's mixing weight alpha: SagNet samples U(0, 1) "
+                                                            "per sample")
+    norm_eps: float = _f(1e-5, "epsilon inside the sqrt of SR/CR's std (eqs. 2-6, 10)")
+
+    def __post_init__(self):
+        _at_least(self, 1, "transfer_channels", "transfer_layers", "transfer_every", "encoder_adv_every")
+        _at_least(self, 0, "adv_style_weight", "adv_content_weight")
+        _positive(self, "style_lr", "content_lr", "norm_eps")
+        if not (self.style or self.content):
+            raise ConfigError("CIBC needs the style or the content branch (or both); for the base agent "
+                              "alone use --no-cibc")
         if self.style_alpha != "uniform":
             try:
                 ok = 0.0 < float(self.style_alpha) <= 1.0
@@ -113,14 +139,18 @@ class AgentConfig:
             if not ok:
                 raise ConfigError(f"style_alpha must be 'uniform' or in (0, 1], got {self.style_alpha!r}")
 
-    @property
-    def transfer(self) -> bool:
-        return self.style or self.content
 
-    def min_image_size(self) -> int:
-        """The smallest image side the encoder accepts: a 3x3 stride-2 VALID conv leaves
-        floor((h - 3) / 2) + 1, and each further 3x3 VALID conv takes 2 off; at least 1 must remain."""
-        return 4 * (self.num_conv_layers - 1) + 3
+# The base agents by name: `--agent NAME`, and `"name"` in config.json's `agent` entry.
+AGENT_CONFIGS: dict[str, type] = {"sac": SACConfig}
+
+
+def agent_name(config) -> str:
+    """The registry name of a base agent's config (its class)."""
+    for name, klass in AGENT_CONFIGS.items():
+        if type(config) is klass:
+            return name
+    raise ConfigError(f"agent config of unknown type {type(config).__name__}; "
+                      f"known: {', '.join(AGENT_CONFIGS)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,7 +176,8 @@ class TrainConfig:
     action_repeat: int = _f(0, "agent step = this many control steps; 0: the task's default")
     seed: int = _f(0, "base PRNG seed")
     seed_loop: Literal["map", "vmap"] = _f("map", "how one device runs its seeds: 'map' (one after another) or 'vmap'")
-    agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+    agent: SACConfig = dataclasses.field(default_factory=SACConfig)  # the base agent's config (any in AGENT_CONFIGS)
+    cibc: CIBCConfig | None = dataclasses.field(default_factory=CIBCConfig)  # None: the base agent alone
 
     def __post_init__(self):
         from cibc_jax.envs.tasks import REGISTRY, TASKS  # light: no model is loaded
@@ -163,6 +194,9 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= {smallest} (the encoder's {self.agent.num_conv_layers} "
                                   f"3x3 convs need it), got {getattr(self, name)}")
         _literal_choices(self)
+        agent_name(self.agent)
+        if self.cibc is not None and not isinstance(self.cibc, CIBCConfig):
+            raise ConfigError(f"cibc must be a CIBCConfig or None, got {type(self.cibc).__name__}")
         repeat = self.resolved_action_repeat
         from cibc_jax.envs.env import EPISODE_CONTROL_STEPS
         if EPISODE_CONTROL_STEPS % repeat:
@@ -185,20 +219,41 @@ class TrainConfig:
         return dict(height=self.height, width=self.width, frame_stack=self.frame_stack,
                     action_repeat=self.resolved_action_repeat)
 
+    @property
+    def agent_name(self) -> str:
+        return agent_name(self.agent)
+
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Plain JSON-able values: the base agent's config carries its registry name under `name`."""
+        out = dataclasses.asdict(self)
+        out["agent"] = {"name": self.agent_name, **out["agent"]}
+        return out
 
     @classmethod
     def from_dict(cls, raw: dict) -> "TrainConfig":
-        """The inverse of `to_dict`; unknown or missing fields are a `ConfigError` naming them."""
+        """The inverse of `to_dict`; unknown or missing fields are a `ConfigError` naming them.
+
+        Also reads the config.json of runs written before agents and CIBC were separate parts
+        (one `agent` entry holding SAC's and CIBC's fields, no `cibc` entry)."""
         raw = dict(raw)
-        agent = raw.pop("agent", {})
-        for klass, values, where in ((cls, raw, ""), (AgentConfig, agent, "agent.")):
+        agent = dict(raw.pop("agent", {}))
+        if "cibc" not in raw:  # the earlier layout
+            cibc_fields = {f.name for f in dataclasses.fields(CIBCConfig)}
+            old = {k: agent.pop(k) for k in list(agent) if k in cibc_fields}
+            raw["cibc"] = None if not (old.get("style", True) or old.get("content", True)) else old
+        cibc = raw.pop("cibc")
+        name = agent.pop("name", "sac")
+        if name not in AGENT_CONFIGS:
+            raise ConfigError(f"unknown agent {name!r} in the config; known: {', '.join(AGENT_CONFIGS)}")
+        checks = [(cls, raw, ""), (AGENT_CONFIGS[name], agent, "agent.")]
+        if cibc is not None:
+            checks.append((CIBCConfig, cibc, "cibc."))
+        for klass, values, where in checks:
             known = {f.name for f in dataclasses.fields(klass)}
             unknown = sorted(set(values) - known)
             if unknown:
                 raise ConfigError(f"unknown config field(s) {', '.join(where + u for u in unknown)}")
-        return cls(**raw, agent=AgentConfig(**agent))
+        return cls(**raw, agent=AGENT_CONFIGS[name](**agent), cibc=None if cibc is None else CIBCConfig(**cibc))
 
 
 def differences(a, b, prefix: str = "") -> list[str]:

@@ -9,12 +9,16 @@ One iteration, for S seeds with N training envs each:
 2. step: one batched `VmapAutoReset` call steps every env of every seed, the training envs
    *and* the evaluation envs (below), so an evaluation costs no extra sequential env steps;
 3. insert: each seed's transitions go into its replay buffer;
-4. update: `round(N * updates_per_step)` updates per seed (skipped for real, by a `lax.cond`
-   on the unbatched iteration counter, until `init_steps` agent steps are in the buffer).
+4. update: N x updates_per_step updates per seed, honoured exactly when fractional (one
+   update every other iteration, say), on batches built as `agent.batch_spec` asks (n-step
+   returns included); skipped for real, by a `lax.cond` on the unbatched iteration counter,
+   until `init_steps` agent steps are in the buffer;
+5. evaluation accounting (returns of the cohorts' episodes, results, the video's frames), and
+   the start of a new evaluation where one is due.
 
 Evaluation keeps the protocol (E deterministic episodes per seed of the policy as it is at
 each evaluation point) but runs alongside training: at an evaluation point the agent state
-is copied into a free *cohort* slot and that cohort's E envs per seed restart from keys
+is copied (its `policy_params` only) into a free *cohort* slot and that cohort's E envs per seed restart from keys
 fixed by the evaluation's index; they then act with the frozen copy, deterministically,
 until each has finished one episode, and the mean return lands in `Evals.results`. K
 cohorts exist so that evaluations whose episodes overlap in time each have envs.
@@ -27,6 +31,7 @@ program `shard_map`s over devices (`cibc_jax.seeds`).
 from __future__ import annotations
 
 import dataclasses
+from fractions import Fraction
 from typing import Any
 
 import jax
@@ -42,6 +47,7 @@ class Stats(struct.PyTreeNode):
     metric_sums: dict       # name -> (S,) sum of the metric over the updates that computed it
     metric_counts: dict     # name -> (S,) how many updates computed it (see `Agent.update`'s `counts`)
     update_iterations: jax.Array  # () iterations whose updates ran
+    updates: jax.Array      # () updates per seed that ran
     return_sum: jax.Array   # (S,) returns of training episodes that ended
     episodes: jax.Array     # (S,) how many ended
     physics_finite: jax.Array  # (S,) every qpos stayed finite
@@ -49,7 +55,7 @@ class Stats(struct.PyTreeNode):
 
 class Evals(struct.PyTreeNode):
     """Evaluation cohorts in flight and the results so far (seeds on every leading axis)."""
-    policy: Any             # agent states (S, K, ...): a frozen copy per cohort
+    policy: Any             # `agent.policy_params` (S, K, ...): a frozen copy per cohort
     index: jax.Array        # (S, K) evaluation index a cohort runs, -1 = free
     restarting: jax.Array   # (S, K) its envs restart at the next step
     ended: jax.Array        # (S, K, E) the env's episode has ended
@@ -81,7 +87,7 @@ class Layout:
     cohorts: int              # K
     eval_iterations: tuple    # iteration after which each evaluation starts (sorted)
     episode_steps: int        # agent steps of one episode (T)
-    updates_per_iteration: int
+    updates: Fraction         # updates per iteration and seed (N x updates per agent step), exactly
     init_steps: int
     batch_size: int
     seed_loop: str
@@ -118,8 +124,9 @@ def _empty_stats(metric_shapes: dict, seeds_here: int) -> Stats:
     names = [k for k in metric_shapes if k != "counts"]
     return Stats(metric_sums={k: jnp.zeros((seeds_here,), jnp.float32) for k in names},
                  metric_counts={k: jnp.zeros((seeds_here,), jnp.float32) for k in names},
-                 update_iterations=jnp.zeros((), jnp.int32), return_sum=jnp.zeros((seeds_here,)),
-                 episodes=jnp.zeros((seeds_here,), jnp.int32), physics_finite=jnp.ones((seeds_here,), bool))
+                 update_iterations=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32),
+                 return_sum=jnp.zeros((seeds_here,)), episodes=jnp.zeros((seeds_here,), jnp.int32),
+                 physics_finite=jnp.ones((seeds_here,), bool))
 
 
 def reset_stats(carry: Carry) -> Carry:
@@ -128,9 +135,21 @@ def reset_stats(carry: Carry) -> Carry:
     return carry.replace(stats=zeroed.replace(physics_finite=jnp.ones_like(carry.stats.physics_finite)))
 
 
+def sample_batch(agent, buffer: replay.ReplayBuffer, key: jax.Array, batch_size: int) -> dict:
+    """One replay batch as `agent.batch_spec` asks for it (its keys, its n-step return)."""
+    spec = agent.batch_spec
+    batch = replay.sample(buffer, key, batch_size, spec.n_step, spec.discount)
+    return {name: batch[name] for name in spec.keys}
+
+
 def metric_shapes(agent, states, batch_shapes: dict, key) -> dict:
     """The update's metric names and shapes for one seed (without running it)."""
     return jax.eval_shape(agent.update, seeds.first_seed(states, agent.shared_axes(states)), batch_shapes, key)[1]
+
+
+def policies(agent, agents, n_seeds: int):
+    """Every seed's `policy_params`, all leaves with a seed axis (what acting and evaluation read)."""
+    return agent.policy_params(seeds.broadcast_shared(agents, agent.shared_axes(agents), n_seeds))
 
 
 def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
@@ -150,12 +169,11 @@ def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed:
 
     frames = env.observation_shape[:2] + (3,)
     # The batch `update` will see: the replay sampler's output, shapes only.
-    batch = jax.eval_shape(lambda b, k: replay.sample(b, k, layout.batch_size), buffer, root)
-    batch = {k: v for k, v in batch.items() if k in agent.batch_keys}
+    batch = jax.eval_shape(lambda b, k: sample_batch(agent, b, k, layout.batch_size), buffer, root)
     names = metric_shapes(agent, agents, batch, root)
     n_cohorts, n_eval, n_evals = layout.cohorts, layout.eval_episodes, len(layout.eval_iterations)
-    per_seed_agents = seeds.broadcast_shared(agents, agent.shared_axes(agents), n_seeds)
-    evals = Evals(policy=jax.tree.map(lambda x: jnp.repeat(x[:, None], n_cohorts, axis=1), per_seed_agents),
+    evals = Evals(policy=jax.tree.map(lambda x: jnp.repeat(x[:, None], n_cohorts, axis=1),
+                                      policies(agent, agents, n_seeds)),
                   index=jnp.full((n_seeds, n_cohorts), -1, jnp.int32), restarting=jnp.zeros((n_seeds, n_cohorts), bool),
                   ended=jnp.ones((n_seeds, n_cohorts, n_eval), bool), returns=jnp.zeros((n_seeds, n_cohorts, n_eval)),
                   results=jnp.full((n_seeds, n_evals), jnp.nan), done=jnp.zeros((n_seeds, n_evals), bool),
@@ -163,6 +181,18 @@ def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed:
                   video_index=jnp.full((n_seeds,), -1, jnp.int32))
     return Carry(agents=agents, buffers=buffers, env_state=env_state, key=per_seed[:, 2], eval_key=per_seed[:, 3],
                  iteration=jnp.zeros((), jnp.int32), stats=_empty_stats(names, n_seeds), evals=evals)
+
+
+def updates_this_iteration(updates: Fraction, iteration: jax.Array) -> tuple[int, jax.Array]:
+    """(updates every iteration runs, whether this one runs one more): iteration i runs
+    floor((i + 1) U) - floor(i U) updates for U = p / q, so any rate is honoured exactly over q
+    iterations (U = 1/2: one update every other iteration)."""
+    p, q = updates.numerator, updates.denominator
+    every = p // q
+    if q == 1:
+        return every, jnp.zeros((), bool)
+    r = iteration % q  # in [0, q): no overflow however long the run
+    return every, ((r + 1) * p) // q - (r * p) // q > every
 
 
 def make_chunk(agent, env: envs.Env, layout: Layout):
@@ -173,10 +203,10 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
     lo, hi = env.action_spec
     act_policy = seeds.act_seeds(layout.seed_loop, agent)
     act_greedy = seeds.act_seeds(layout.seed_loop, agent, deterministic=True)
-    block = getattr(agent, "update_block", 1)
-    if layout.updates_per_iteration % block:
-        block = 1
-    learn = seeds.update_many_seeds(layout.seed_loop, agent, block)
+    every, _ = updates_this_iteration(layout.updates, jnp.zeros((), jnp.int32))
+    # Blocks with a static schedule need the agent's counter at a multiple of the block at their start.
+    block = agent.update_block if layout.updates.denominator == 1 and every % agent.update_block == 0 else 1
+    learn = seeds.update_many_seeds(layout.seed_loop, agent)
     eval_points = jnp.asarray(layout.eval_iterations, jnp.int32)
 
     def by_seed(x):
@@ -185,84 +215,112 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
     def flat(x):
         return x.reshape((n_seeds * per_seed_envs,) + x.shape[2:])
 
-    def cohort_policy(evals, j):
-        policy = jax.tree.map(lambda x: x[:, j], evals.policy)
-        return seeds.unshare(policy, agent.shared_axes(policy))
-
-    def iteration(carry: Carry, train: jax.Array) -> Carry:
-        keys = jax.vmap(split_keys)(carry.key)
+    # ---- 1. act ----------------------------------------------------------------------------------
+    def act(carry: Carry, keys: dict) -> list:
+        """[training actions (S, N, A), then each cohort's greedy actions (S, E, A)]."""
         obs = by_seed(carry.env_state.obs)                               # (S, N + K E, H, W, C)
-        policy = act_policy(carry.agents, obs[:, :n_train], keys["act"])
+        policy = act_policy(policies(agent, carry.agents, n_seeds), obs[:, :n_train], keys["act"])
         uniform = jax.vmap(lambda kk: jax.random.uniform(kk, (n_train, env.action_size), minval=lo, maxval=hi))(
             keys["explore"])
         warm = carry.iteration * n_train < layout.init_steps
         actions = [jnp.where(warm, uniform, policy)]
         unused = jax.random.split(jax.random.PRNGKey(0), n_seeds)  # greedy actions draw nothing
-        evals = carry.evals
         for j in range(n_cohorts):
             cohort_obs = obs[:, n_train + j * n_eval: n_train + (j + 1) * n_eval]
-            actions.append(act_greedy(cohort_policy(evals, j), cohort_obs, unused))
+            cohort = jax.tree.map(lambda x: x[:, j], carry.evals.policy)
+            actions.append(act_greedy(cohort, cohort_obs, unused))
+        return actions
+
+    # ---- 2. step every env (training and evaluation envs in one batched call) ----------------------
+    def step(carry: Carry, actions: list, train: jax.Array):
         restart = jnp.concatenate([jnp.zeros((n_seeds, n_train), bool),
-                                   jnp.repeat(evals.restarting, n_eval, axis=1)], axis=1)
+                                   jnp.repeat(carry.evals.restarting, n_eval, axis=1)], axis=1)
         stepped = batched.step(carry.env_state, flat(jnp.concatenate(actions, axis=1)), flat(restart))
-        ended = by_seed(stepped.done | stepped.truncated)
         # Without training, the training envs stand still (only evaluation envs advance).
         keep = jnp.concatenate([jnp.full((n_seeds, n_train), train),
                                 jnp.ones((n_seeds, n_cohorts * n_eval), bool)], axis=1)
         env_state = jax.tree.map(
             lambda new, old: jnp.where(flat(keep).reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
             stepped, carry.env_state)
+        return stepped, env_state
 
-        # ---- training: insert, update, statistics ------------------------------------------------
-        def train_part(args):
+    # ---- 3. insert ----------------------------------------------------------------------------------
+    def insert(buffers, actions, stepped, ended):
+        tr = slice(0, n_train)
+        return jax.vmap(replay.insert)(
+            buffers, actions[0], by_seed(stepped.reward)[:, tr],
+            by_seed(stepped.info["terminal_obs"][..., -3:])[:, tr], by_seed(stepped.done)[:, tr],
+            ended[:, tr], by_seed(stepped.obs[..., -3:])[:, tr])
+
+    # ---- 4. update ----------------------------------------------------------------------------------
+    def learn_block(agents, buffers, block_keys, size: int):
+        """`size` updates per seed on fresh batches: (agents, (metric sums, counts) per seed)."""
+        keys_per_update = jax.vmap(lambda kk: jax.random.split(kk, 2 * size))(block_keys)
+        sample_keys, learn_keys = keys_per_update[:, :size], keys_per_update[:, size:]
+        batches = jax.vmap(jax.vmap(lambda b, kk: sample_batch(agent, b, kk, layout.batch_size),
+                                    in_axes=(None, 0)))(buffers, sample_keys)  # (S, size, B, ...)
+        agents, metrics = learn(agents, batches, learn_keys)   # metrics (S, size)
+        counts = metrics.pop("counts", {})
+        sums = {k: jnp.sum(v.astype(jnp.float32), 1) for k, v in metrics.items()}
+        made = {k: jnp.sum(counts[k], 1) if k in counts else jnp.full((n_seeds,), float(size)) for k in metrics}
+        return agents, (sums, made)
+
+    def update(carry: Carry, agents, buffers, key: jax.Array):
+        """This iteration's updates: (agents, (metric sums, counts), iterations that updated, updates)."""
+        extra_due = updates_this_iteration(layout.updates, carry.iteration)[1]
+
+        def static_updates(agents):
+            if every == 0:
+                template = jax.eval_shape(lambda a: learn_block(a, buffers, key, 1), agents)[1]
+                return agents, jax.tree.map(lambda t: jnp.zeros(t.shape, t.dtype), template)
+            block_keys = jax.vmap(lambda kk: jax.random.split(kk, every // block), out_axes=1)(key)
+            agents, (sums, made) = jax.lax.scan(lambda a, kk: learn_block(a, buffers, kk, block), agents, block_keys)
+            return agents, jax.tree.map(lambda m: jnp.sum(m, 0), (sums, made))
+
+        def do_updates(agents):
+            agents, totals = static_updates(agents)
+            if layout.updates.denominator == 1:
+                return agents, totals, jnp.ones((), jnp.int32), jnp.asarray(every, jnp.int32)
+            extra_keys = jax.vmap(lambda kk: jax.random.fold_in(kk, every))(key)
+
+            def one_more(agents):
+                agents, more = learn_block(agents, buffers, extra_keys, 1)
+                return agents, jax.tree.map(jnp.add, totals, more)
+
+            agents, totals = jax.lax.cond(extra_due, one_more, lambda a: (a, totals), agents)
+            count = every + extra_due.astype(jnp.int32)
+            return agents, totals, (count > 0).astype(jnp.int32), count
+
+        def no_updates(agents):
+            template = jax.eval_shape(do_updates, agents)[1]
+            zeros = jax.tree.map(lambda t: jnp.zeros(t.shape, t.dtype), template)
+            return agents, zeros, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
+
+        # `iteration` is unbatched, so this cond skips the updates during warm-up for real.
+        ready = (carry.iteration + 1) * n_train >= layout.init_steps
+        return jax.lax.cond(ready, do_updates, no_updates, agents)
+
+    def train_part(carry: Carry, actions, stepped, ended, keys):
+        def run(args):
             agents, buffers, stats = args
+            buffers = insert(buffers, actions, stepped, ended)
+            agents, (sums, made), ran, count = update(carry, agents, buffers, keys["update"])
             tr = slice(0, n_train)
-            buffers = jax.vmap(replay.insert)(
-                buffers, actions[0], by_seed(stepped.reward)[:, tr],
-                by_seed(stepped.info["terminal_obs"][..., -3:])[:, tr], by_seed(stepped.done)[:, tr],
-                ended[:, tr], by_seed(stepped.obs[..., -3:])[:, tr])
-
-            def do_updates(agents):
-                def one_block(agents, block_keys):                      # block_keys (S, key)
-                    keys_per_update = jax.vmap(lambda kk: jax.random.split(kk, 2 * block))(block_keys)
-                    sample_keys, learn_keys = keys_per_update[:, :block], keys_per_update[:, block:]
-                    batches = jax.vmap(jax.vmap(lambda b, kk: replay.sample(b, kk, layout.batch_size),
-                                                in_axes=(None, 0)))(buffers, sample_keys)  # (S, block, B, ...)
-                    batches = {name: batches[name] for name in agent.batch_keys}
-                    agents, metrics = learn(agents, batches, learn_keys)   # metrics (S, block)
-                    counts = metrics.pop("counts", {})
-                    sums = {k: jnp.sum(v.astype(jnp.float32), 1) for k, v in metrics.items()}
-                    made = {k: jnp.sum(counts[k], 1) if k in counts else jnp.full((n_seeds,), float(block))
-                            for k in metrics}
-                    return agents, (sums, made)
-                block_keys = jax.vmap(lambda kk: jax.random.split(kk, layout.updates_per_iteration // block),
-                                      out_axes=1)(keys["update"])
-                agents, (sums, made) = jax.lax.scan(one_block, agents, block_keys)
-                return agents, jax.tree.map(lambda m: jnp.sum(m, 0), (sums, made)), jnp.ones((), jnp.int32)
-
-            def no_updates(agents):
-                template = jax.eval_shape(do_updates, agents)[1]
-                return agents, jax.tree.map(lambda t: jnp.zeros(t.shape, t.dtype), template), jnp.zeros((), jnp.int32)
-
-            # `iteration` is unbatched, so this cond skips the updates during warm-up for real.
-            ready = (carry.iteration + 1) * n_train >= layout.init_steps
-            agents, (sums, made), ran = jax.lax.cond(ready, do_updates, no_updates, agents)
             episode_return = by_seed(stepped.info["terminal_return"])[:, tr]
             stats = stats.replace(
                 metric_sums={name: stats.metric_sums[name] + sums[name] for name in stats.metric_sums},
                 metric_counts={name: stats.metric_counts[name] + made[name] for name in stats.metric_counts},
-                update_iterations=stats.update_iterations + ran,
+                update_iterations=stats.update_iterations + ran, updates=stats.updates + count,
                 return_sum=stats.return_sum + jnp.sum(jnp.where(ended[:, tr], episode_return, 0.0), 1),
                 episodes=stats.episodes + jnp.sum(ended[:, tr], 1).astype(jnp.int32),
                 physics_finite=stats.physics_finite & jnp.all(
                     jnp.isfinite(by_seed(stepped.data.qpos)[:, tr]), axis=(1, 2)))
             return agents, buffers, stats
+        return run
 
-        agents, buffers, stats = jax.lax.cond(train, train_part, lambda args: args,
-                                              (carry.agents, carry.buffers, carry.stats))
-        iteration_count = carry.iteration + train.astype(jnp.int32)
-
-        # ---- evaluation bookkeeping -------------------------------------------------------------
+    # ---- 5. evaluation accounting -------------------------------------------------------------------
+    def account_evaluations(evals: Evals, stepped, ended) -> Evals:
+        """Returns of the cohorts' episodes, finished evaluations' results, the video's next frame."""
         eval_reward = by_seed(stepped.reward)[:, n_train:].reshape(n_seeds, n_cohorts, n_eval)
         eval_ended = ended[:, n_train:].reshape(n_seeds, n_cohorts, n_eval)
         counting = (~evals.ended) & (~evals.restarting[..., None])   # a restarting step earns nothing
@@ -273,7 +331,12 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
         slot_of_eval = jnp.where(finished, evals.index, len(layout.eval_iterations))  # out of range: dropped
         results = evals.results.at[seed_rows, slot_of_eval].set(jnp.mean(returns, -1), mode="drop")
         done = evals.done.at[seed_rows, slot_of_eval].set(True, mode="drop")
-        # The newest cohort's first env of each seed is filmed: frame t of its episode at index t.
+        video = film(evals, stepped, eval_ended)
+        return evals.replace(index=jnp.where(finished, -1, evals.index), restarting=jnp.zeros_like(evals.restarting),
+                             ended=now_ended, returns=returns, results=results, done=done, video=video)
+
+    def film(evals: Evals, stepped, eval_ended):
+        """The newest cohort's first env of each seed is filmed: frame t of its episode at index t."""
         filmed = (evals.index >= 0) & (evals.index == evals.video_index[:, None])          # (S, K)
         env0_ended = eval_ended[..., 0] & ~evals.restarting
         record = filmed & (evals.restarting | ~evals.ended[..., 0])
@@ -285,21 +348,19 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
         t = jnp.where(evals.restarting, 0, jnp.where(env0_ended, layout.episode_steps, step_in_episode))
         frame = jnp.sum(jnp.where(record[..., None, None, None], shown, 0), axis=1).astype(jnp.uint8)
         t = jnp.sum(jnp.where(record, t, 0), axis=1)
-        video = jnp.where(jnp.any(record, 1)[:, None, None, None, None],
-                          jax.vmap(lambda v, f, tt: v.at[tt].set(f))(evals.video, frame, t), evals.video)
-        evals = evals.replace(index=jnp.where(finished, -1, evals.index), restarting=jnp.zeros_like(evals.restarting),
-                              ended=now_ended, returns=returns, results=results, done=done, video=video)
+        return jnp.where(jnp.any(record, 1)[:, None, None, None, None],
+                         jax.vmap(lambda v, f, tt: v.at[tt].set(f))(evals.video, frame, t), evals.video)
 
-        # ---- a new evaluation starts after this iteration? ---------------------------------------
+    # ---- 6. a new evaluation starts after this iteration? --------------------------------------------
+    def maybe_start_evaluation(carry: Carry, agents, evals: Evals, env_state, iteration_count, train):
         position = jnp.searchsorted(eval_points, iteration_count)
         due = train & (position < eval_points.shape[0]) & (eval_points[jnp.minimum(position, eval_points.shape[0] - 1)]
                                                             == iteration_count)
-        env_rng = env_state.info["rng"]
 
         def start(args):
             evals, env_rng = args
             slot = position % n_cohorts
-            frozen = seeds.broadcast_shared(agents, agent.shared_axes(agents), n_seeds)
+            frozen = policies(agent, agents, n_seeds)
             policy = jax.tree.map(lambda store, x: store.at[:, slot].set(x), evals.policy, frozen)
             rngs = jax.vmap(lambda kk: jax.random.split(jax.random.fold_in(kk, position), n_eval))(carry.eval_key)
             rng_by_seed = by_seed(env_rng)
@@ -311,8 +372,19 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
                 video_index=jnp.full((n_seeds,), position, jnp.int32),
                 video=jnp.zeros_like(evals.video)), flat(rng_by_seed)
 
-        evals, env_rng = jax.lax.cond(due, start, lambda args: args, (evals, env_rng))
-        env_state = env_state.replace(info={**env_state.info, "rng": env_rng})
+        evals, env_rng = jax.lax.cond(due, start, lambda args: args, (evals, env_state.info["rng"]))
+        return evals, env_state.replace(info={**env_state.info, "rng": env_rng})
+
+    def iteration(carry: Carry, train: jax.Array) -> Carry:
+        keys = jax.vmap(split_keys)(carry.key)
+        actions = act(carry, keys)
+        stepped, env_state = step(carry, actions, train)
+        ended = by_seed(stepped.done | stepped.truncated)
+        agents, buffers, stats = jax.lax.cond(train, train_part(carry, actions, stepped, ended, keys),
+                                              lambda args: args, (carry.agents, carry.buffers, carry.stats))
+        iteration_count = carry.iteration + train.astype(jnp.int32)
+        evals = account_evaluations(carry.evals, stepped, ended)
+        evals, env_state = maybe_start_evaluation(carry, agents, evals, env_state, iteration_count, train)
         return carry.replace(agents=agents, buffers=buffers, env_state=env_state, key=keys["next"],
                              iteration=iteration_count, stats=stats, evals=evals)
 

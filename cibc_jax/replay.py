@@ -7,6 +7,11 @@ first frame (the reset frame) is kept once in a small ring `starts`, indexed by 
 episode's number. A transition's observation at episode time `p` stacks the frames of
 times `p-k+1 .. p`, clamped at 0 like the env's reset stack, so no stack ever spans an
 episode boundary. Truncation (`last` without `terminal`) is bootstrapped through.
+
+n-step batches (`sample(..., n_step=n)`) draw windows of n consecutive transitions of one
+episode: the reward is the discounted sum over the window, `next_obs` the observation n steps
+on, `discount` gamma^n. A window that reaches a termination ends there (discount 0); one that
+would run past a time limit or past the newest transition is never drawn (DrQ-v2's replay).
 """
 from __future__ import annotations
 
@@ -110,8 +115,8 @@ def insert(buffer: ReplayBuffer, action: jax.Array, reward: jax.Array, next_fram
                           current_time=jnp.where(last, 0, buffer.current_time + 1))
 
 
-def valid_mask(buffer: ReplayBuffer) -> jax.Array:
-    """(N, C) bool: slots whose transition and whole frame stacks are still in the buffer."""
+def valid_mask(buffer: ReplayBuffer, n_step: int = 1) -> jax.Array:
+    """(N, C) bool: slots whose transition (and n-step window) and whole frame stacks are in the buffer."""
     cap, k = buffer.capacity_per_env, buffer.frame_stack
     slots = jnp.arange(cap)
     newest = buffer.inserted - 1
@@ -123,7 +128,14 @@ def valid_mask(buffer: ReplayBuffer) -> jax.Array:
     reach = jnp.minimum(buffer.episode_time, k)
     frames_kept = (absolute[None, :] - reach) >= oldest
     start_kept = buffer.episode > (buffer.current_episode[:, None] - buffer.starts.shape[1])
-    return filled[None, :] & frames_kept & start_kept & (buffer.episode >= 0)
+    valid = filled[None, :] & frames_kept & start_kept & (buffer.episode >= 0)
+    ended = jnp.zeros_like(valid)  # a termination already inside the window: it ends there
+    for j in range(1, n_step):
+        ended = ended | jnp.roll(buffer.terminal, -(j - 1), axis=1)
+        written = (absolute + j <= newest)[None, :]
+        same = jnp.roll(buffer.episode, -j, axis=1) == buffer.episode
+        valid = valid & (ended | (written & same))
+    return valid
 
 
 def _frame_at(buffer: ReplayBuffer, env, slot, time_in_episode, episode_time):
@@ -135,36 +147,64 @@ def _frame_at(buffer: ReplayBuffer, env, slot, time_in_episode, episode_time):
     return jnp.where(q == 0, start, buffer.frames[env, earlier_slot])
 
 
-def gather(buffer: ReplayBuffer, env: jax.Array, slot: jax.Array) -> dict:
-    """The transitions at (env, slot) with rebuilt stacks: obs/next_obs uint8 (B, H, W, 3k)."""
+def gather(buffer: ReplayBuffer, env: jax.Array, slot: jax.Array, n_step: int = 1, discount: float = 0.99) -> dict:
+    """The transitions at (env, slot) with rebuilt stacks: obs/next_obs uint8 (B, H, W, 3k).
+
+    With `n_step` > 1 each is the window of `n_step` transitions from (env, slot) (valid windows
+    only: `valid_mask(buffer, n_step)`): reward sum_j gamma^j r_j up to a termination, next_obs
+    the stack after the window, terminal 1.0 where it ended in a termination; `discount` is
+    gamma^n (0 after a termination) for every n."""
     k = buffer.frame_stack
+    if n_step == 1:
+        def one(e, s):
+            p = buffer.episode_time[e, s]
+            obs = [_frame_at(buffer, e, s, p - j, p) for j in range(k - 1, -1, -1)]
+            nxt = obs[1:] + [buffer.frames[e, s]]
+            return jnp.concatenate(obs, -1), jnp.concatenate(nxt, -1)
 
-    def one(e, s):
+        obs, next_obs = jax.vmap(one)(env, slot)
+        terminal = buffer.terminal[env, slot].astype(jnp.float32)
+        return dict(obs=obs, next_obs=next_obs, action=buffer.action[env, slot],
+                    reward=buffer.reward[env, slot], terminal=terminal, discount=discount * (1.0 - terminal))
+
+    cap = buffer.capacity_per_env
+
+    def window(e, s):
         p = buffer.episode_time[e, s]
+        alive, total, length, gain = jnp.ones(()), jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.ones(())
+        for j in range(n_step):
+            slot_j = (s + j) % cap
+            total = total + alive * gain * buffer.reward[e, slot_j]
+            length = length + alive.astype(jnp.int32)
+            gain = gain * discount
+            alive = alive * (1.0 - buffer.terminal[e, slot_j].astype(jnp.float32))
         obs = [_frame_at(buffer, e, s, p - j, p) for j in range(k - 1, -1, -1)]
-        nxt = obs[1:] + [buffer.frames[e, s]]
-        return jnp.concatenate(obs, -1), jnp.concatenate(nxt, -1)
+        end = p + length  # the episode time after the window
+        nxt = [_frame_at(buffer, e, s, end - j, p) for j in range(k - 1, -1, -1)]
+        return (jnp.concatenate(obs, -1), jnp.concatenate(nxt, -1), total, 1.0 - alive,
+                (discount ** length.astype(jnp.float32)) * alive)
 
-    obs, next_obs = jax.vmap(one)(env, slot)
-    return dict(obs=obs, next_obs=next_obs, action=buffer.action[env, slot],
-                reward=buffer.reward[env, slot], terminal=buffer.terminal[env, slot].astype(jnp.float32))
+    obs, next_obs, reward, terminal, factor = jax.vmap(window)(env, slot)
+    return dict(obs=obs, next_obs=next_obs, action=buffer.action[env, slot], reward=reward,
+                terminal=terminal, discount=factor)
 
 
-def sample_indices(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> tuple[jax.Array, jax.Array]:
+def sample_indices(buffer: ReplayBuffer, key: jax.Array, batch_size: int,
+                   n_step: int = 1) -> tuple[jax.Array, jax.Array]:
     """(env, slot) of `batch_size` transitions drawn uniformly, with replacement, from the valid entries.
 
     The r-th valid entry (r uniform in [0, count)) is found by a binary search in the running
     count of valid entries: O(N*C + B log(N*C)) work, where `jax.random.categorical` over
     N*C masked logits would draw B*N*C Gumbel numbers per batch.
     """
-    mask = valid_mask(buffer).reshape(-1)
+    mask = valid_mask(buffer, n_step).reshape(-1)
     running = jnp.cumsum(mask.astype(jnp.int32))
     rank = jax.random.randint(key, (batch_size,), 0, jnp.maximum(running[-1], 1))
     flat = jnp.searchsorted(running, rank, side="right")  # first entry whose count exceeds rank
     return jnp.divmod(flat, buffer.capacity_per_env)
 
 
-def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> dict:
-    """`batch_size` transitions drawn uniformly (with replacement) from the valid entries."""
-    env, slot = sample_indices(buffer, key, batch_size)
-    return gather(buffer, env, slot)
+def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int, n_step: int = 1, discount: float = 0.99) -> dict:
+    """`batch_size` transitions (n-step windows) drawn uniformly, with replacement, from the valid ones."""
+    env, slot = sample_indices(buffer, key, batch_size, n_step)
+    return gather(buffer, env, slot, n_step, discount)

@@ -19,7 +19,7 @@ import numpy as np
 
 from cibc_jax import artefacts, envs, loop, replay, seeds, stopping
 from cibc_jax import run_dir as rd
-from cibc_jax.agent import CIBC, check_agent
+from cibc_jax.agent import check_agent, make_agent
 from cibc_jax.config import ConfigError, TrainConfig
 from cibc_jax.schedule import Schedule, make_schedule
 
@@ -79,7 +79,7 @@ def train_row(stats, iteration: int, schedule: Schedule, seconds: float, frames_
     ran = int(stats.update_iterations)
     row = {"kind": "train", "iteration": iteration, "logged_at": iteration, "frames": schedule.frames(iteration),
            "seconds": seconds, "fps_per_seed": frames_in_interval / max(seconds, 1e-9),
-           "updates": ran * schedule.updates_per_iteration}  # per seed, in this interval
+           "updates": int(stats.updates)}  # per seed, in this interval
     for name, total in sorted(stats.metric_sums.items()):
         made = np.asarray(stats.metric_counts[name], float)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -160,7 +160,7 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     Raises ConfigError, RunDirError, CheckpointError or TrainingError with a one-line
     message; nothing is written before the config, devices, memory and directory check out.
     """
-    agent = agent or CIBC(cfg.agent)
+    agent = agent or make_agent(cfg)
     used, run, schedule, env = prepare(cfg, out, agent, resume, devices, overwrite)
     if overwrite and run.exists():
         run.lock()  # no other process may be using what is about to go
@@ -184,7 +184,7 @@ def _layout(cfg: TrainConfig, schedule: Schedule, env: envs.Env) -> loop.Layout:
         seeds=cfg.seeds, num_envs=cfg.num_envs, eval_episodes=cfg.eval_episodes,
         cohorts=loop.cohorts_needed(schedule.eval_iterations, env.max_agent_steps),
         eval_iterations=schedule.eval_iterations, episode_steps=env.max_agent_steps,
-        updates_per_iteration=schedule.updates_per_iteration, init_steps=cfg.init_steps,
+        updates=schedule.updates_per_iteration, init_steps=cfg.init_steps,
         batch_size=cfg.batch_size, seed_loop=cfg.seed_loop)
 
 
@@ -312,7 +312,9 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
 def _final_artefacts(cfg: TrainConfig, agent, env, carry, run: rd.RunDir) -> None:
     evals = _to_host(carry.evals)
     artefacts.video(run.file(rd.VIDEO), np.asarray(evals.video)[0], env.control_timestep * env.action_repeat)
+    if not hasattr(agent, "pictures"):  # the optional picture hook (CIBC's transfer images)
+        return
     first = seeds.first_seed(_to_host(carry.agents), agent.shared_axes(carry.agents))
     obs = np.asarray(_to_host(carry.env_state.obs))[:4]
-    columns = {name: np.asarray(image) for name, image in agent.artefact_images(first, jnp.asarray(obs)).items()}
+    columns = {name: np.asarray(image) for name, image in agent.pictures(first, jnp.asarray(obs)).items()}
     artefacts.transfer_grid(run.file(rd.TRANSFER), obs, columns)

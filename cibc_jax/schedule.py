@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from fractions import Fraction
 
 from cibc_jax.config import TrainConfig
 
@@ -18,7 +19,7 @@ class Schedule:
     total_iterations: int
     eval_iterations: tuple          # after which iterations an evaluation starts (the last is the end)
     checkpoint_iterations: tuple    # after which iterations a checkpoint is due (the last is the end)
-    updates_per_iteration: int
+    updates_per_iteration: Fraction  # per seed: num_envs x updates_per_step, exactly
     notes: tuple = ()
 
     def frames(self, iteration: int) -> int:
@@ -48,12 +49,12 @@ def make_schedule(cfg: TrainConfig) -> Schedule:
     if cfg.eval_every % per_iteration:
         notes.append(f"--eval-every {cfg.eval_every} is not a multiple of one iteration ({unit}): each evaluation "
                      f"starts at the first iteration boundary after a multiple of {cfg.eval_every} frames")
-    updates = cfg.num_envs * cfg.updates_per_step
-    rounded = max(1, round(updates))
-    if not math.isclose(updates, rounded):
-        notes.append(f"--updates-per-step {cfg.updates_per_step} x {cfg.num_envs} env(s) is not a whole number "
-                     f"of updates per iteration: running {rounded}")
+    rate = Fraction(cfg.updates_per_step).limit_denominator(1000)
+    if not math.isclose(float(rate), cfg.updates_per_step, rel_tol=1e-9):
+        notes.append(f"--updates-per-step {cfg.updates_per_step} runs as {rate} (the nearest fraction with a "
+                     f"denominator of at most 1000)")
+    updates = rate * cfg.num_envs
     return Schedule(frames_per_iteration=per_iteration, total_iterations=total,
                     eval_iterations=tuple(_points(cfg.eval_every, per_iteration, total)),
                     checkpoint_iterations=tuple(_points(cfg.ckpt_every, per_iteration, total)),
-                    updates_per_iteration=rounded, notes=tuple(notes))
+                    updates_per_iteration=updates, notes=tuple(notes))

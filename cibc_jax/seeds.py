@@ -40,18 +40,19 @@ def init_seeds(agent, keys: jax.Array, obs_shape, action_size: int):
 
 def unshare(states, axes):
     """Take one copy (seed 0) of every leaf that `axes` marks shared (None)."""
-    return jax.tree.map(lambda a, x: x if a == 0 else x[0], axes, states, is_leaf=lambda a: a is None)
+    return jax.tree.map(lambda a, x: x if a == 0 or x is None else x[0], axes, states, is_leaf=lambda a: a is None)
 
 
 def broadcast_shared(states, axes, seeds: int):
     """Every leaf with a seed axis: the shared (None) leaves of `axes` broadcast to `seeds` copies."""
-    return jax.tree.map(lambda a, x: x if a == 0 else jnp.broadcast_to(x, (seeds,) + jnp.shape(x)),
+    return jax.tree.map(lambda a, x: x if a == 0 or x is None else jnp.broadcast_to(x, (seeds,) + jnp.shape(x)),
                         axes, states, is_leaf=lambda a: a is None)
 
 
 def first_seed(states, axes):
     """Seed 0's state alone: per-seed leaves indexed at 0, shared leaves as they are."""
-    return jax.tree.map(lambda a, x: x[0] if a == 0 else x, axes, states, is_leaf=lambda a: a is None)
+    return jax.tree.map(lambda a, x: x[0] if a == 0 and x is not None else x, axes, states,
+                        is_leaf=lambda a: a is None)
 
 
 def over_seeds(kind: str, fn: Callable, shared_axes: Callable) -> Callable:
@@ -86,20 +87,17 @@ def update_seeds(kind: str, agent) -> Callable:
     return _learning_over_seeds(kind, agent, agent.update)
 
 
-def update_many_seeds(kind: str, agent, block: int) -> Callable:
-    """`block` updates per seed in a row: `(states, batches (S, block, ...), keys (S, block)) ->
-    (states, metrics (S, block))`, through `agent.update_many` where the agent has one."""
-    if block > 1 and hasattr(agent, "update_many"):
-        many = agent.update_many
-    else:
-        def many(state, batches, keys):
-            return jax.lax.scan(lambda s, xs: agent.update(s, *xs), state, (batches, keys))
-    return _learning_over_seeds(kind, agent, many)
+def update_many_seeds(kind: str, agent) -> Callable:
+    """`agent.update_many` per seed: `(states, batches (S, n, ...), keys (S, n)) -> (states, metrics (S, n))`."""
+    return _learning_over_seeds(kind, agent, agent.update_many)
 
 
 def act_seeds(kind: str, agent, deterministic: bool = False) -> Callable:
-    """`agent.act` over seeds: `(states, obs (S, ..., H, W, C), keys (S,)) -> actions (S, ..., A)`."""
-    return over_seeds(kind, lambda s, o, k: agent.act(s, o, k, deterministic), agent.shared_axes)
+    """`agent.act` over seeds: `(policies (S, ...), obs (S, ..., H, W, C), keys (S,)) -> actions (S, ..., A)`.
+
+    `policies` are `agent.policy_params` with every leaf stacked by seed (`loop.policies`)."""
+    return over_seeds(kind, lambda p, o, k: agent.act(p, o, k, deterministic),
+                      lambda policy: jax.tree.map(lambda _: 0, policy))
 
 
 # ------------------------------------------------------------------------------------ devices

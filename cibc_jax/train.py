@@ -9,10 +9,10 @@ from __future__ import annotations
 import sys
 
 from cibc_jax.cli import build_parser, main
-from cibc_jax.config import AgentConfig, ConfigError, TrainConfig
+from cibc_jax.config import CIBCConfig, ConfigError, SACConfig, TrainConfig
 from cibc_jax.runner import TrainingError, TrainResult, train
 
-__all__ = ["AgentConfig", "ConfigError", "TrainConfig", "TrainResult", "TrainingError", "build_parser", "main",
+__all__ = ["CIBCConfig", "ConfigError", "SACConfig", "TrainConfig", "TrainResult", "TrainingError", "build_parser", "main",
            "train"]
 
 if __name__ == "__main__":

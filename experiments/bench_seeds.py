@@ -6,7 +6,7 @@ and the replay sampler's cost.
 
 `map` runs the single-seed program once per seed (`lax.map`); `vmap` batches the seeds,
 which turns every `xla` conv into a grouped conv (one group per seed), while `patches`
-convs (patch extraction + matmul, `AgentConfig.conv_impl`) vmap into batched matmuls.
+convs (patch extraction + matmul, `SACConfig.conv_impl`) vmap into batched matmuls.
 One timed call is a jitted `lax.scan` over `transfer_every` updates (the full schedule,
 like bench_update.py); 1 seed with the same form is timed too, for the ratio S seeds / 1.
 The sampler rows time drawing `batch` transitions per seed from buffers of `--capacity`
@@ -60,7 +60,8 @@ def main(argv=None):
     for dtype in args.dtypes:
         for form in args.forms:
             loop, conv = form.split("/")
-            cibc = agent.CIBC(agent.AgentConfig(hidden_dim=args.hidden_dim, compute_dtype=dtype, conv_impl=conv))
+            cibc = agent.CIBC(agent.SAC(agent.SACConfig(hidden_dim=args.hidden_dim, compute_dtype=dtype,
+                                                        conv_impl=conv)), agent.CIBCConfig())
             cycle = cibc.config.transfer_every
             for s in sorted({1, args.seeds}):
                 states = seeds.init_seeds(cibc, jax.random.split(jax.random.PRNGKey(1), s), obs_shape, a)
@@ -68,13 +69,13 @@ def main(argv=None):
                 batches = batches_for(s)
 
                 @jax.jit
-                def run(states, key):
+                def run(states, batches, key):  # batches an argument: not a captured constant
                     def body(st, kk):
                         st, m = step(st, batches, jax.random.split(kk, s))
                         return st, m["critic_loss"]
                     return jax.lax.scan(body, states, jax.random.split(key, cycle))
 
-                sec, first, _ = timing.time_call(run, states, jax.random.PRNGKey(2), repeats=args.repeats)
+                sec, first, _ = timing.time_call(run, states, batches, jax.random.PRNGKey(2), repeats=args.repeats)
                 ms = 1e3 * sec / cycle
                 rows.append(dict(kind="update", loop=loop, conv=conv, dtype=dtype, seeds=s, batch=b,
                                  ms_per_update_all_seeds=ms, ms_per_seed=ms / s, compile_plus_first_s=first))

@@ -44,12 +44,13 @@ def parse_args(argv=None):
 
 
 def make_config(args, seeds: int, num_envs: int, seed_loop: str | None = None, conv: str = "xla"):
-    from cibc_jax.config import AgentConfig, TrainConfig
-    agent = AgentConfig(hidden_dim=args.hidden_dim, compute_dtype="bfloat16" if args.bf16 else "float32",
-                        conv_impl=conv)
+    """Full CIBC on SAC at the benchmark's sizes."""
+    from cibc_jax.config import CIBCConfig, SACConfig, TrainConfig
+    agent = SACConfig(hidden_dim=args.hidden_dim, compute_dtype="bfloat16" if args.bf16 else "float32",
+                      conv_impl=conv)
     return TrainConfig(task=args.task, seeds=seeds, num_envs=num_envs, batch_size=args.batch, height=args.size,
                        width=args.size, replay_capacity=args.replay_capacity,
-                       seed_loop=seed_loop or args.seed_loop, agent=agent)
+                       seed_loop=seed_loop or args.seed_loop, agent=agent, cibc=CIBCConfig())
 
 
 def parse_spec(spec: str):
@@ -64,13 +65,13 @@ def cost_rows(args) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-    from cibc_jax import agent as agent_lib
     from cibc_jax import envs
-    from cibc_jax.agent import updates
+    from cibc_jax.agent import make_agent, sac
 
     cfg = make_config(args, 1, 1)
     env = envs.make(cfg.task, **cfg.env_kwargs())
-    state = agent_lib.init(jax.random.PRNGKey(0), env.observation_shape, env.action_size, cfg.agent)
+    agent = make_agent(cfg)
+    state = agent.init(jax.random.PRNGKey(0), env.observation_shape, env.action_size)
     b = args.batch
     k = jax.random.split(jax.random.PRNGKey(1), 4)
     batch = dict(obs=jax.random.randint(k[0], (b,) + env.observation_shape, 0, 256).astype(jnp.uint8),
@@ -80,29 +81,30 @@ def cost_rows(args) -> list[dict]:
     key = jax.random.PRNGKey(2)
     features = jnp.zeros((b, cfg.agent.feature_dim))
     images = batch["obs"].astype(jnp.float32) / 255
+    base = agent.base
+    m, losses = base.parts(env.action_size)
 
-    def transfer(s, bb, kk):
-        encoder = s.critic["encoder"]
-        out = updates.style_update(s, encoder, s.critic["w_style"], images, kk)
-        return out, updates.content_update(s, encoder, images, kk)
+    def critic(s, bb, kk, adversarial: bool):
+        if not adversarial:
+            return base.critic_step(s.base, bb, kk)
+        return base.critic_step(s.base, bb, kk, {"w_style": s.w_style}, agent.adversary(s))
 
     parts = {
-        "critic": lambda s, bb, kk: updates.critic_update(s, bb, kk, False),
-        "critic+adversarial": lambda s, bb, kk: updates.critic_update(s, bb, kk, True),
-        "actor+temperature": lambda s, bb, kk: updates.actor_update(s, s.critic, features, kk),
-        "transfer nets": transfer,
-        "update, plain (critic only)": lambda s, bb, kk: updates.scheduled_update(
-            s.replace(step=jnp.int32(0)), bb, kk, actor_due=False, target_due=False),
+        "critic": lambda s, bb, kk: critic(s, bb, kk, False),
+        "critic+adversarial": lambda s, bb, kk: critic(s, bb, kk, True),
+        "actor+temperature": lambda s, bb, kk: sac.actor_update(m, losses, s.base, s.base.critic, features, kk),
+        "transfer nets": lambda s, bb, kk: agent.transfer_step(s, images, kk, kk),
+        "update, plain (critic only)": lambda s, bb, kk: base.update_at(s.base, bb, kk, 0),
     }
     rows = {}
     for name, fn in parts.items():
         rows[name] = timing.cost(fn, state, batch, key)
         print(f"cost {name:30s} {rows[name]['flops'] / 1e9:9.1f} GFLOP {rows[name]['bytes'] / 1e9:8.2f} GB", flush=True)
-    a = cfg.agent
-    amortised = {m: rows["critic"][m] * (1 - 1 / a.encoder_adv_every)
-                 + rows["critic+adversarial"][m] / a.encoder_adv_every
+    a, c = cfg.agent, cfg.cibc
+    amortised = {m: rows["critic"][m] * (1 - 1 / c.encoder_adv_every)
+                 + rows["critic+adversarial"][m] / c.encoder_adv_every
                  + rows["actor+temperature"][m] / a.actor_update_every
-                 + rows["transfer nets"][m] / a.transfer_every for m in ("flops", "bytes")}
+                 + rows["transfer nets"][m] / c.transfer_every for m in ("flops", "bytes")}
     print(f"cost {'amortised update':30s} {amortised['flops'] / 1e9:9.1f} GFLOP {amortised['bytes'] / 1e9:8.2f} GB "
           "(target updates add elementwise work only)", flush=True)
     out = [dict(kind="cost", part=name, batch=b, dtype=a.compute_dtype, **v) for name, v in rows.items()]
@@ -116,18 +118,18 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
 
     from cibc_jax import envs, loop, replay, runner
     from cibc_jax import seeds as seeds_lib
-    from cibc_jax.agent import CIBC
+    from cibc_jax.agent import make_agent
     from cibc_jax.schedule import make_schedule
 
     seeds, num_envs, seed_loop, conv = parse_spec(spec)
     cfg = make_config(args, seeds, num_envs, seed_loop, conv)
     schedule = make_schedule(cfg)
     env = envs.make(cfg.task, **cfg.env_kwargs())
-    agent = CIBC(cfg.agent)
+    agent = make_agent(cfg)
     layout = runner._layout(cfg, schedule, env)
     name = f"{seeds}x{num_envs}:{cfg.seed_loop}:{conv}"
     print(f"[{name}] {seeds} seed(s) x {num_envs} envs, {layout.cohorts} eval cohort(s) x {cfg.eval_episodes} envs; "
-          f"{schedule.updates_per_iteration} updates/iteration", flush=True)
+          f"{float(schedule.updates_per_iteration):g} updates/iteration", flush=True)
     t0 = time.perf_counter()
     carry = jax.block_until_ready(loop.init_carry(agent, env, layout, cfg.replay_capacity, cfg.seed))
     init_s = time.perf_counter() - t0
@@ -153,7 +155,7 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
                cohorts=layout.cohorts,
                dtype=cfg.agent.compute_dtype, batch=cfg.batch_size, init_s=init_s, compile_s=compile_s,
                warmup_s=warm_s, ms_per_iteration=1e3 * per_iteration,
-               ms_per_update=1e3 * per_iteration / schedule.updates_per_iteration,
+               ms_per_update=1e3 * per_iteration / float(schedule.updates_per_iteration),
                fps_per_seed=frames_per_iteration / per_iteration,
                projected_500k_minutes=total * 500_000 / cfg.frames / 60)
     print(f"[{name}] init {init_s:.0f}s compile {compile_s:.0f}s warm-up {warm_s:.1f}s; steady "
@@ -185,12 +187,12 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
         return sum(jnp.sum(leaf.astype(jnp.float32)) for leaf in jax.tree.leaves(x))
 
     zeros_actions = lambda n: jnp.zeros((n, env.action_size))  # noqa: E731
-    batch = jax.vmap(lambda b, q: replay.sample(b, q, cfg.batch_size))(carry.buffers, keys)
+    batch = jax.vmap(lambda b, q: loop.sample_batch(agent, b, q, cfg.batch_size))(carry.buffers, keys)
     # name -> (fn(carry, *operands), initial carry, operands)
     stages = {
         # Inputs depend on the running sum, so XLA cannot hoist the work out of the scan.
-        "act (policy, training envs)": (lambda acc, agents, o, k: acc + consume(act(
-            agents, o + (acc > 1e30).astype(o.dtype), k)), jnp.zeros(()), (carry.agents, obs, keys)),
+        "act (policy, training envs)": (lambda acc, pol, o, k: acc + consume(act(
+            pol, o + (acc > 1e30).astype(o.dtype), k)), jnp.zeros(()), (loop.policies(agent, carry.agents, s), obs, keys)),
         "env step (training envs)": (lambda st, a: batched_train.step(st, a), train_state,
                                      (zeros_actions(s * num_envs),)),
         "env step (training + eval envs)": (lambda st, a: batched_all.step(st, a), carry.env_state,
@@ -203,7 +205,7 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
             buffers, k + acc.astype(k.dtype))), jnp.zeros(()), (carry.buffers, keys)),
         "one update per seed": (lambda st, bb, k: update_seeds(st, bb, k)[0], carry.agents, (batch, keys)),
     }
-    per_iteration_count = {"one update per seed": schedule.updates_per_iteration}
+    per_iteration_count = {"one update per seed": float(schedule.updates_per_iteration)}
     for stage, (fn, init, operands) in stages.items():
         sec, first, _ = timing.time_call(scan(fn), init, *operands, repeats=3)
         ms = 1e3 * sec / reps

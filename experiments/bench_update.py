@@ -3,7 +3,7 @@
     python experiments/bench_update.py [--batch 256 512] [--variants baseline style content full]
                                        [--dtypes float32 bfloat16] [--cycles 2]
 
-One timed call is `CIBC.update_many` over `transfer_every` (T_s = 100) updates, each on its
+One timed call is the agent's `update_many` over `transfer_every` (T_s = 100) updates, each on its
 own random 84x84x9 uint8 batch passed as an argument (walker's 6-dim actions), as the training loop runs them, so the
 style/content/adversarial steps that run once per cycle are included at their real rate. Warmed up first; the
 median over `--repeats` calls is reported. With an older checkout first on PYTHONPATH (one
@@ -18,7 +18,8 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 import timing  # noqa: E402
 
-VARIANTS = {"baseline": dict(style=False, content=False), "style": dict(style=True, content=False),
+# baseline: the SAC base alone (no CIBC); the others: CIBC on SAC with these branches.
+VARIANTS = {"baseline": None, "style": dict(style=True, content=False),
             "content": dict(style=False, content=True), "full": dict(style=True, content=True)}
 
 
@@ -49,25 +50,39 @@ def random_batches(key, count: int, batch: int, obs_shape, action_size: int) -> 
                 reward=jax.random.uniform(k[3], shape), terminal=jnp.zeros(shape))
 
 
-def cycle_function(agent_module, config):
-    """`run(state, batches, keys) -> (state, critic losses)`: one schedule cycle of updates.
+def cycle_setup(agent_module, variant: str, dtype: str, hidden_dim: int, obs_shape, action_size: int):
+    """(run, state, cycle): `run(state, batches, keys) -> (state, critic losses)` runs one schedule
+    cycle (`cycle` = T_s updates) of `variant`; `state` is a fresh agent state.
 
-    Everything it reads is an argument (nothing captured as a constant of the compiled
-    program). Through `CIBC.update_many` where the package has it (as the training loop runs
-    updates), else a scan of `agent.update` (older checkouts, for before/after figures)."""
+    Everything `run` reads is an argument (nothing is captured as a constant of the compiled
+    program). With this checkout it is the agent's `update_many` (as the training loop runs
+    updates); with an older checkout (no `make_agent`), its `CIBC.update_many` or a scan of
+    `agent.update`, for before/after figures."""
     import jax
 
-    cibc = getattr(agent_module, "CIBC", None)
-    if cibc is not None and hasattr(cibc(config), "update_many"):
-        many = cibc(config).update_many
+    key = jax.random.PRNGKey(1)
+    if hasattr(agent_module, "make_agent"):
+        from cibc_jax.config import CIBCConfig, SACConfig
+        base = agent_module.SAC(SACConfig(hidden_dim=hidden_dim, compute_dtype=dtype))
+        agent = base if variant == "baseline" else agent_module.CIBC(base, CIBCConfig(**VARIANTS[variant]))
+        cycle = CIBCConfig().transfer_every
+        many, state = agent.update_many, agent.init(key, obs_shape, action_size)
     else:
-        def many(state, batches, keys):
-            return jax.lax.scan(lambda s, xs: agent_module.update(s, *xs), state, (batches, keys))
+        config = agent_module.AgentConfig(hidden_dim=hidden_dim, compute_dtype=dtype,
+                                          **({"style": False, "content": False} if variant == "baseline"
+                                             else VARIANTS[variant]))
+        state, cycle = agent_module.init(key, obs_shape, action_size, config), config.transfer_every
+        cibc = getattr(agent_module, "CIBC", None)
+        if cibc is not None and hasattr(cibc(config), "update_many"):
+            many = cibc(config).update_many
+        else:
+            def many(state, batches, keys):
+                return jax.lax.scan(lambda s, xs: agent_module.update(s, *xs), state, (batches, keys))
 
     def run(state, batches, keys):
         state, metrics = many(state, batches, keys)
         return state, metrics["critic_loss"]
-    return run
+    return run, state, cycle
 
 
 def main(argv=None):
@@ -84,13 +99,11 @@ def main(argv=None):
     for b in args.batch:
         for dtype in args.dtypes:
             for variant in args.variants:
-                config = agent.AgentConfig(hidden_dim=args.hidden_dim, compute_dtype=dtype, **VARIANTS[variant])
-                state = agent.init(jax.random.PRNGKey(1), obs_shape, args.action_size, config)
-                cycle = config.transfer_every
+                run, state, cycle = cycle_setup(agent, variant, dtype, args.hidden_dim, obs_shape, args.action_size)
                 # Every update of one schedule cycle, each on its own batch, as the loop runs them.
                 batches = random_batches(jax.random.PRNGKey(0), cycle, b, obs_shape, args.action_size)
                 keys = jax.random.split(jax.random.PRNGKey(3), cycle)
-                run = jax.jit(cycle_function(agent, config), donate_argnums=0)
+                run = jax.jit(run, donate_argnums=0)
                 sec, compile_s, (state, losses) = timing.time_call(
                     lambda carry: run(carry[0], batches, keys), (state, None), repeats=args.repeats, donate=True)
                 del batches

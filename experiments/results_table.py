@@ -43,10 +43,20 @@ FRAMES = (100_000, 500_000)
 
 
 def variant_of(cfg: dict) -> str:
+    """The paper's names on SAC (full CIBC, the no-style / no-content ablations, SAC-AE = the base
+    alone); on another base its name, '+cibc' and the ablation. Reads both config.json layouts
+    (before agents were parts, CIBC's fields sat in `agent`)."""
     agent = cfg.get("agent", {})
-    style, content = agent.get("style", True), agent.get("content", True)
-    return {(True, True): "full", (False, True): "no-style", (True, False): "no-content",
-            (False, False): "sac-ae"}[(style, content)]
+    base = agent.get("name", "sac")
+    cibc = cfg["cibc"] if "cibc" in cfg else agent
+    if cibc is None:
+        return "sac-ae" if base == "sac" else base
+    style, content = cibc.get("style", True), cibc.get("content", True)
+    if base == "sac":
+        return {(True, True): "full", (False, True): "no-style", (True, False): "no-content",
+                (False, False): "sac-ae"}[(style, content)]
+    return base + "+cibc" + {(True, True): "", (False, True): " no-style", (True, False): " no-content"}[
+        (style, content)]
 
 
 def setting_of(cfg: dict) -> str:

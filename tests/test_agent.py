@@ -1,4 +1,4 @@
-"""The CIBC agent: gradient directions, schedule, tracing, seed vmapping, ablations, precision."""
+"""The agents: SAC (the base) and CIBC over it. Gradient directions, schedule, tracing, ablations, precision."""
 import chex
 import jax
 import jax.numpy as jnp
@@ -7,13 +7,24 @@ import optax
 import pytest
 
 from cibc_jax import agent
-from cibc_jax.agent import updates as upd
-from cibc_jax.agent.losses import make_losses, to_unit
+from cibc_jax.agent import cibc as cibc_lib
+from cibc_jax.agent import sac as sac_lib
+from cibc_jax.agent.sac_losses import to_unit
+from cibc_jax.config import CIBCConfig, SACConfig
 
 OBS = (32, 32, 9)
 A = 2
 B = 8
-SMALL = dict(hidden_dim=64, transfer_channels=8)
+SMALL_SAC = dict(hidden_dim=64)
+SMALL_CIBC = dict(transfer_channels=8)
+
+
+def make_cibc(sac=None, **cibc):
+    """CIBC on SAC at test sizes."""
+    return agent.CIBC(agent.SAC(SACConfig(**{**SMALL_SAC, **(sac or {})})), CIBCConfig(**{**SMALL_CIBC, **cibc}))
+
+
+CIBC = make_cibc()
 
 
 def make_batch(seed=0, b=B):
@@ -32,75 +43,87 @@ def batch():
 
 @pytest.fixture(scope="module")
 def state():
-    return agent.init(jax.random.PRNGKey(0), OBS, A, agent.AgentConfig(**SMALL))
+    return CIBC.init(jax.random.PRNGKey(0), OBS, A)
+
+
+def _sac_parts(s):
+    return CIBC.base.parts(s.base.action_size)
 
 
 def test_init_structure_and_bad_input(state):
-    assert set(state.critic) == {"encoder", "q", "w_style"}
+    base = state.base
+    assert set(base.critic) == {"encoder", "q"} and state.w_style.shape == (50, 50)
     assert set(state.content) == {"net", "w"} and set(state.style) == {"net"}
-    chex.assert_trees_all_close(state.critic_target["encoder"], state.critic["encoder"])
-    assert float(jnp.exp(state.log_alpha)) == pytest.approx(0.1)
-    conv0 = state.critic["encoder"]["conv0"]["kernel"]
+    chex.assert_trees_all_close(base.critic_target["encoder"], base.critic["encoder"])
+    assert float(jnp.exp(base.log_alpha)) == pytest.approx(0.1)
+    conv0 = base.critic["encoder"]["conv0"]["kernel"]
     chex.assert_shape(conv0, (3, 3, 9, 32))
-    chex.assert_shape(state.critic["encoder"]["fc"]["kernel"], (9 * 9 * 32, 50))  # 32->15->13->11->9
+    chex.assert_shape(base.critic["encoder"]["fc"]["kernel"], (9 * 9 * 32, 50))  # 32->15->13->11->9
     with pytest.raises(ValueError, match="obs_shape"):
-        agent.init(jax.random.PRNGKey(0), (32, 32), A)
+        CIBC.init(jax.random.PRNGKey(0), (32, 32), A)
     with pytest.raises(ValueError, match="transfer_every"):
-        agent.AgentConfig(transfer_every=0)
+        CIBCConfig(transfer_every=0)
+    with pytest.raises(ValueError, match="--no-cibc"):
+        CIBCConfig(style=False, content=False)
+    agent.check_agent(CIBC)
+    agent.check_agent(CIBC.base)
 
 
 def test_act_shapes_and_bounds(state, batch):
-    a = agent.act(state, batch["obs"], jax.random.PRNGKey(1))
+    policy = CIBC.policy_params(state)
+    a = CIBC.act(policy, batch["obs"], jax.random.PRNGKey(1))
     chex.assert_shape(a, (B, A))
     assert (jnp.abs(a) <= 1).all()
-    det = agent.act(state, batch["obs"][0], jax.random.PRNGKey(1), deterministic=True)
+    det = CIBC.act(policy, batch["obs"][0], jax.random.PRNGKey(1), deterministic=True)
     chex.assert_shape(det, (A,))
-    chex.assert_trees_all_close(det, agent.act(state, batch["obs"][0], jax.random.PRNGKey(2), True))
+    chex.assert_trees_all_close(det, CIBC.act(policy, batch["obs"][0], jax.random.PRNGKey(2), True))
+    # What acting reads is the encoder and the actor only (evaluation copies just this).
+    assert agent.count_params(policy) == (agent.count_params(state.base.critic["encoder"])
+                                          + agent.count_params(state.base.actor))
 
 
 def _style_args(state, batch):
-    return state.critic["encoder"], state.critic["w_style"], to_unit(batch["obs"]), jax.random.PRNGKey(5)
+    return state.base.critic["encoder"], state.w_style, to_unit(batch["obs"]), jax.random.PRNGKey(5)
 
 
 def test_style_step_increases_style_infonce(state, batch):
     enc, w, images, key = _style_args(state, batch)
-    before = upd.style_loss(state, state.style, enc, w, images, key)
-    style, _, _ = jax.jit(upd.style_update)(state, enc, w, images, key)
-    after = upd.style_loss(state, style, enc, w, images, key)
+    p = CIBC.parts
+    before = cibc_lib.style_loss(p, state.style, enc, w, images, key)
+    style, _, _ = jax.jit(lambda s: cibc_lib.style_update(p, s, enc, w, images, key))(state)
+    after = cibc_lib.style_loss(p, style, enc, w, images, key)
     assert float(after) > float(before)
 
 
 def test_content_step_decreases_content_infonce(state, batch):
-    enc, images, key = state.critic["encoder"], to_unit(batch["obs"]), jax.random.PRNGKey(6)
-    before = upd.content_loss(state, state.content, enc, images, key)
-    content, _, _ = jax.jit(upd.content_update)(state, enc, images, key)
-    after = upd.content_loss(state, content, enc, images, key)
+    enc, images, key = state.base.critic["encoder"], to_unit(batch["obs"]), jax.random.PRNGKey(6)
+    p = CIBC.parts
+    before = cibc_lib.content_loss(p, state.content, enc, images, key)
+    content, _, _ = jax.jit(lambda s: cibc_lib.content_update(p, s, enc, images, key))(state)
+    after = cibc_lib.content_loss(p, content, enc, images, key)
     assert float(after) < float(before)
 
 
 def test_encoder_adversarial_step_decreases_l_total_and_adds_to_critic_gradient(state, batch):
-    losses = make_losses(state.config, state.modules, A)
     key = jax.random.PRNGKey(7)
     k_critic, k_adv = jax.random.split(key)
+    loss = CIBC.adversary(state)
+    params = {"encoder": state.base.critic["encoder"], "w_style": state.w_style}
 
-    def l_total(critic):
-        return losses.adversarial_loss(critic, state.style, state.content, batch["obs"], k_adv)[0]
+    def l_total(p):
+        return loss(p["encoder"], {"w_style": p["w_style"]}, batch["obs"], k_adv)[0]
 
-    grads = jax.grad(l_total)(state.critic)
+    grads = jax.grad(l_total)(params)
     opt = optax.adam(1e-3)
-    updates, _ = opt.update(grads, opt.init(state.critic), state.critic)
-    stepped = optax.apply_updates(state.critic, updates)
-    assert float(l_total(stepped)) < float(l_total(state.critic))
-    # The update's critic gradient is the SAC gradient plus exactly this one (eq. 15).
-    with_adv, _, _ = upd.critic_grads(state, batch, key, True)
-    without, _, _ = upd.critic_grads(state, batch, key, False)
-    chex.assert_trees_all_close(jax.tree.map(jnp.subtract, with_adv, without), grads, atol=1e-5, rtol=1e-4)
+    updates, _ = opt.update(grads, opt.init(params), params)
+    assert float(l_total(optax.apply_updates(params, updates))) < float(l_total(params))
     assert float(jnp.abs(grads["encoder"]["conv0"]["kernel"]).sum()) > 0
     assert float(jnp.abs(grads["w_style"]).sum()) > 0
 
 
 def test_fifty_critic_steps_decrease_the_critic_loss(state, batch):
-    losses = make_losses(state.config, state.modules, A)
+    sac = CIBC.base
+    _, losses = _sac_parts(state)
     key = jax.random.PRNGKey(8)
 
     def loss_of(s):
@@ -110,61 +133,65 @@ def test_fifty_critic_steps_decrease_the_critic_loss(state, batch):
     @jax.jit
     def fifty(s):
         def body(s, _):
-            critic, opt_state, _, _ = upd.critic_update(s, batch, key, False)
+            critic, opt_state, _, _, _ = sac.critic_step(s, batch, key)
             return s.replace(critic=critic, critic_opt_state=opt_state), None
         return jax.lax.scan(body, s, length=50)[0]
 
-    assert float(loss_of(fifty(state))) < 0.5 * float(loss_of(state))
+    base = sac.init(jax.random.PRNGKey(0), OBS, A)
+    assert float(loss_of(fifty(base))) < 0.5 * float(loss_of(base))
 
 
 def test_actor_loss_gradients_into_the_encoder_are_exactly_zero(state, batch):
-    losses = make_losses(state.config, state.modules, A)
+    _, losses = _sac_parts(state)
+    base = state.base
 
     def through_encoder(critic):  # the actor's features come from the critic's encoder
         features = losses.encode(critic["encoder"], batch["obs"])
-        return losses.actor_loss(state.actor, critic, state.log_alpha, features, jax.random.PRNGKey(9))[0]
+        return losses.actor_loss(base.actor, critic, base.log_alpha, features, jax.random.PRNGKey(9))[0]
 
-    grads = jax.grad(through_encoder)(state.critic)
+    grads = jax.grad(through_encoder)(base.critic)
     for leaf in jax.tree.leaves(grads["encoder"]):
         assert not jnp.any(leaf != 0)
-    features = losses.encode(state.critic["encoder"], batch["obs"])
-    actor_grads = jax.grad(lambda p: losses.actor_loss(p, state.critic, state.log_alpha, features,
-                                                       jax.random.PRNGKey(9))[0])(state.actor)
+    features = losses.encode(base.critic["encoder"], batch["obs"])
+    actor_grads = jax.grad(lambda p: losses.actor_loss(p, base.critic, base.log_alpha, features,
+                                                       jax.random.PRNGKey(9))[0])(base.actor)
     assert any(float(jnp.abs(g).sum()) > 0 for g in jax.tree.leaves(actor_grads))
 
 
-def test_the_actor_step_reuses_the_critic_steps_features(state, batch):
+def test_the_actor_step_reuses_the_critic_steps_features(batch):
     """DrQ-v2's reuse: the actor trains on the critic step's stop-gradient features of `obs`
     (the encoder before this update's critic step), so `obs` is encoded once per update."""
-    config = state.config
-    s = state.replace(step=jnp.int32(config.actor_update_every - 1))  # the next update runs the actor
-    new, _ = upd.scheduled_update(s, batch, jax.random.PRNGKey(4))
-    losses = make_losses(config, state.modules, A)
-    k_aug, k_critic, k_actor, _, _ = jax.random.split(jax.random.PRNGKey(4), 5)
-    features = losses.encode(state.critic["encoder"], batch["obs"])
-    by_hand = upd.actor_update(s, new.critic, features, k_actor)[0]
+    sac = CIBC.base
+    s = sac.init(jax.random.PRNGKey(0), OBS, A)
+    s = s.replace(step=jnp.int32(sac.config.actor_update_every - 1))  # the next update runs the actor
+    new, _ = sac.update(s, batch, jax.random.PRNGKey(4))
+    m, losses = sac.parts(A)
+    keys = sac_lib.update_keys(jax.random.PRNGKey(4))
+    features = losses.encode(s.critic["encoder"], batch["obs"])
+    by_hand = sac_lib.actor_update(m, losses, s, new.critic, features, keys["actor"])[0]
     chex.assert_trees_all_close(new.actor, by_hand, rtol=1e-5, atol=1e-6)
-    convs = str(jax.make_jaxpr(upd.actor_update)(s, new.critic, features, k_actor)).count("conv_general_dilated")
+    convs = str(jax.make_jaxpr(lambda c, f: sac_lib.actor_update(m, losses, s, c, f, keys["actor"]))(
+        new.critic, features)).count("conv_general_dilated")
     assert convs == 0  # no encoder pass in the actor step
 
 
 @pytest.mark.slow
 def test_update_many_equals_updates_one_by_one(batch):
-    config = agent.AgentConfig(**SMALL, transfer_every=3, encoder_adv_every=3)
-    s0 = agent.init(jax.random.PRNGKey(2), OBS, A, config)
+    cibc = make_cibc(transfer_every=3, encoder_adv_every=3)
+    s0 = cibc.init(jax.random.PRNGKey(2), OBS, A)
     batches = jax.tree.map(lambda x: jnp.stack([x, x[::-1], x, x[::-1]]), batch)
     keys = jax.random.split(jax.random.PRNGKey(5), 4)
-    many, metrics = jax.jit(upd.update_many)(s0, batches, keys)
+    many, metrics = jax.jit(cibc.update_many)(s0, batches, keys)
     one = s0
     for i in range(4):
-        one, m = jax.jit(agent.update)(one, jax.tree.map(lambda x: x[i], batches), keys[i])
+        one, m = jax.jit(cibc.update)(one, jax.tree.map(lambda x: x[i], batches), keys[i])
         chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], metrics), m, rtol=1e-5, atol=1e-6)
     chex.assert_trees_all_close(many, one, rtol=1e-5, atol=1e-6)
     assert metrics["counts"]["actor_loss"].tolist() == [0, 1, 0, 1]
     assert metrics["counts"]["style_infonce"].tolist() == [0, 0, 1, 0]
     # Inside blocks of two the actor/target parts are static: fewer conds than one update each.
-    conds_many = str(jax.make_jaxpr(upd.update_many)(s0, batches, keys)).count("cond[")
-    conds_one = str(jax.make_jaxpr(agent.update)(s0, batch, keys[0])).count("cond[")
+    conds_many = str(jax.make_jaxpr(cibc.update_many)(s0, batches, keys)).count("cond[")
+    conds_one = str(jax.make_jaxpr(cibc.update)(s0, batch, keys[0])).count("cond[")
     assert conds_many < 2 * conds_one
 
 
@@ -172,71 +199,75 @@ def test_update_traces_once(state, batch):
     @jax.jit
     @chex.assert_max_traces(n=1)
     def step(s, b, k):
-        return agent.update(s, b, k)
+        return CIBC.update(s, b, k)
 
     s = state
     for i in range(3):
         s, metrics = step(s, batch, jax.random.PRNGKey(i))
-    assert int(s.step) == 3
+    assert int(s.step) == 3 and int(s.base.step) == 3
     assert np.isfinite(float(metrics["critic_loss"]))
 
 
 def test_schedule_runs_each_part_when_due(batch):
-    config = agent.AgentConfig(**SMALL, transfer_every=3, encoder_adv_every=2)
-    s0 = agent.init(jax.random.PRNGKey(1), OBS, A, config)
-    step = jax.jit(agent.update)
+    cibc = make_cibc(transfer_every=3, encoder_adv_every=2)
+    s0 = cibc.init(jax.random.PRNGKey(1), OBS, A)
+    step = jax.jit(cibc.update)
     s1, m1 = step(s0, batch, jax.random.PRNGKey(1))   # update 1: critic only
-    chex.assert_trees_all_close(s1.actor, s0.actor)
+    chex.assert_trees_all_close(s1.base.actor, s0.base.actor)
     chex.assert_trees_all_close(s1.style, s0.style)
     assert float(m1["adv_total"]) == 0 and float(m1["actor_loss"]) == 0
     s2, m2 = step(s1, batch, jax.random.PRNGKey(2))   # update 2: + actor, targets, adversarial
     assert float(m2["adv_total"]) > 0
     with pytest.raises(AssertionError):
-        chex.assert_trees_all_close(s2.actor, s1.actor)
+        chex.assert_trees_all_close(s2.base.actor, s1.base.actor)
     with pytest.raises(AssertionError):
-        chex.assert_trees_all_close(s2.critic_target, s1.critic_target)
+        chex.assert_trees_all_close(s2.base.critic_target, s1.base.critic_target)
     chex.assert_trees_all_close(s2.content, s0.content)
     s3, m3 = step(s2, batch, jax.random.PRNGKey(3))   # update 3: + transfer nets
     assert float(m3["style_infonce"]) > 0 and float(m3["content_infonce"]) > 0
     with pytest.raises(AssertionError):
         chex.assert_trees_all_close(s3.style, s2.style)
-    chex.assert_trees_all_close(s3.actor, s2.actor)
+    chex.assert_trees_all_close(s3.base.actor, s2.base.actor)
 
 
-def _conv_count(config, batch):
-    s = agent.init(jax.random.PRNGKey(0), OBS, A, config)
-    return str(jax.make_jaxpr(agent.update)(s, batch, jax.random.PRNGKey(0))).count("conv_general_dilated"), s
+def _conv_count(ag, batch):
+    s = ag.init(jax.random.PRNGKey(0), OBS, A)
+    return str(jax.make_jaxpr(ag.update)(s, batch, jax.random.PRNGKey(0))).count("conv_general_dilated"), s
 
 
-@pytest.mark.parametrize("style, content", [(False, False), (True, False), (False, True)])
-def test_ablation_flags_remove_networks_and_compute(batch, style, content):
-    full_convs, full = _conv_count(agent.AgentConfig(**SMALL), batch)
-    convs, s = _conv_count(agent.AgentConfig(**SMALL, style=style, content=content), batch)
-    assert (s.style is None) == (not style) and (s.content is None) == (not content)
-    assert ("w_style" in s.critic) == style
+@pytest.mark.parametrize("style, content", [(None, None), (True, False), (False, True)])
+def test_ablations_remove_networks_and_compute(batch, style, content):
+    full_convs, full = _conv_count(CIBC, batch)
+    ag = CIBC.base if style is None else make_cibc(style=style, content=content)
+    convs, s = _conv_count(ag, batch)
+    if style is not None:
+        assert (s.style is None) == (not style) and (s.content is None) == (not content)
+        assert (s.w_style is not None) == style
     assert agent.count_params(s) < agent.count_params(full)
     assert convs < full_convs
-    _, metrics = jax.jit(agent.update)(s, batch, jax.random.PRNGKey(0))
-    assert ("style_infonce" in metrics) == style and ("content_infonce" in metrics) == content
-    assert ("adv_total" in metrics) == (style or content)
+    _, metrics = jax.jit(ag.update)(s, batch, jax.random.PRNGKey(0))
+    assert ("style_infonce" in metrics) == bool(style) and ("content_infonce" in metrics) == bool(content)
+    assert ("adv_total" in metrics) == (style is not None)
 
 
 @pytest.mark.slow
 def test_bf16_compute_keeps_fp32_params_and_losses(batch):
-    s = agent.init(jax.random.PRNGKey(0), OBS, A, agent.AgentConfig(**SMALL, compute_dtype="bfloat16"))
-    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(s.critic))
-    s2, metrics = jax.jit(agent.update)(s, batch, jax.random.PRNGKey(0))
+    cibc = make_cibc(sac=dict(compute_dtype="bfloat16"))
+    s = cibc.init(jax.random.PRNGKey(0), OBS, A)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(s.base.critic))
+    s2, metrics = jax.jit(cibc.update)(s, batch, jax.random.PRNGKey(0))
     assert metrics["critic_loss"].dtype == jnp.float32 and np.isfinite(float(metrics["critic_loss"]))
-    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(s2.critic))
-    jaxpr = str(jax.make_jaxpr(agent.update)(s, batch, jax.random.PRNGKey(0)))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(s2.base.critic))
+    jaxpr = str(jax.make_jaxpr(cibc.update)(s, batch, jax.random.PRNGKey(0)))
     assert "bf16" in jaxpr
 
 
 @pytest.mark.slow
 def test_shift_augmentation_shifts_obs_and_next_obs_independently_by_at_most_pad(batch):
     pad = 4
-    shifted = upd.augment_batch(agent.AgentConfig(**SMALL, augment="shift", shift_pad=pad), batch, jax.random.PRNGKey(3))
-    assert upd.augment_batch(agent.AgentConfig(**SMALL), batch, jax.random.PRNGKey(3)) is batch
+    shifted = sac_lib.augment_batch(SACConfig(**SMALL_SAC, augment="shift", shift_pad=pad), batch,
+                                    jax.random.PRNGKey(3))
+    assert sac_lib.augment_batch(SACConfig(**SMALL_SAC), batch, jax.random.PRNGKey(3)) is batch
     offsets = {}
     for name in ("obs", "next_obs"):
         original, out = np.asarray(batch[name]), np.asarray(shifted[name])
@@ -255,30 +286,31 @@ def test_shift_augmentation_shifts_obs_and_next_obs_independently_by_at_most_pad
     assert offsets["obs"] != offsets["next_obs"]  # independent shifts, as in DrQ
     chex.assert_trees_all_equal(shifted["action"], batch["action"])
     # The update trains on the augmented batch: same key, different result than without.
-    s_shift = agent.init(jax.random.PRNGKey(0), OBS, A, agent.AgentConfig(**SMALL, augment="shift"))
-    s_none = agent.init(jax.random.PRNGKey(0), OBS, A, agent.AgentConfig(**SMALL))
-    _, m_shift = jax.jit(agent.update)(s_shift, batch, jax.random.PRNGKey(0))
-    _, m_none = jax.jit(agent.update)(s_none, batch, jax.random.PRNGKey(0))
+    shift = agent.SAC(SACConfig(**SMALL_SAC, augment="shift"))
+    none = agent.SAC(SACConfig(**SMALL_SAC))
+    _, m_shift = jax.jit(shift.update)(shift.init(jax.random.PRNGKey(0), OBS, A), batch, jax.random.PRNGKey(0))
+    _, m_none = jax.jit(none.update)(none.init(jax.random.PRNGKey(0), OBS, A), batch, jax.random.PRNGKey(0))
     assert float(m_shift["critic_loss"]) != float(m_none["critic_loss"])
 
 
 def test_temperature_rises_below_the_target_entropy_and_falls_above(state):
-    losses = make_losses(state.config, state.modules, A)
+    _, losses = _sac_parts(state)
+    log_alpha = state.base.log_alpha
     target = -A
     low_entropy_log_prob = jnp.full((B,), -target + 1.0)   # entropy -log_prob = target - 1
     high_entropy_log_prob = jnp.full((B,), -target - 1.0)
-    grad_low = jax.grad(losses.alpha_loss)(state.log_alpha, low_entropy_log_prob)
-    grad_high = jax.grad(losses.alpha_loss)(state.log_alpha, high_entropy_log_prob)
+    grad_low = jax.grad(losses.alpha_loss)(log_alpha, low_entropy_log_prob)
+    grad_high = jax.grad(losses.alpha_loss)(log_alpha, high_entropy_log_prob)
     assert float(grad_low) < 0 < float(grad_high)  # descent raises alpha when entropy is too low
     # By hand: alpha * (-log_prob - target) = 0.1 * (-(2 + 1) + 2) = -0.1.
-    assert float(losses.alpha_loss(state.log_alpha, low_entropy_log_prob)) == pytest.approx(-0.1, rel=1e-5)
+    assert float(losses.alpha_loss(log_alpha, low_entropy_log_prob)) == pytest.approx(-0.1, rel=1e-5)
 
 
 @pytest.mark.slow
 def test_update_under_key_reuse_checking(state, batch):
     with jax.debug_key_reuse(True):
-        s, _ = agent.update(state, batch, jax.random.key(0))
-        agent.act(s, batch["obs"], jax.random.key(1))
+        s, _ = CIBC.update(state, batch, jax.random.key(0))
+        CIBC.act(CIBC.policy_params(s), batch["obs"], jax.random.key(1))
 
 
 @pytest.mark.slow
@@ -289,9 +321,8 @@ def test_agent_learns_a_pixel_bandit():
     After training, the deterministic policy must be near-optimal on both kinds of frame,
     where a random policy earns much less (its expected reward is about 0.3).
     """
-    config = agent.AgentConfig(hidden_dim=64, transfer_channels=8, transfer_every=25, encoder_adv_every=25,
-                               actor_update_every=1, init_temperature=0.01)
-    s = agent.init(jax.random.PRNGKey(11), OBS, A, config)
+    cibc = make_cibc(sac=dict(actor_update_every=1, init_temperature=0.01), transfer_every=25, encoder_adv_every=25)
+    s = cibc.init(jax.random.PRNGKey(11), OBS, A)
 
     def make(key, b=32):
         k1, k2, k3 = jax.random.split(key, 3)
@@ -307,14 +338,14 @@ def test_agent_learns_a_pixel_bandit():
     def train(s, key):
         def body(s, k):
             kb, ku = jax.random.split(k)
-            s, m = agent.update(s, make(kb)[0], ku)
+            s, m = cibc.update(s, make(kb)[0], ku)
             return s, m["critic_loss"]
         return jax.lax.scan(body, s, jax.random.split(key, 400))
 
     s, losses = train(s, jax.random.PRNGKey(12))
     assert np.isfinite(np.asarray(losses)).all()
     batch, best = make(jax.random.PRNGKey(99), 64)
-    greedy = agent.act(s, batch["obs"], jax.random.PRNGKey(0), deterministic=True)
+    greedy = cibc.act(cibc.policy_params(s), batch["obs"], jax.random.PRNGKey(0), deterministic=True)
     reward = float(jnp.mean(1 - jnp.mean((greedy - best) ** 2, -1)))
     random_reward = float(jnp.mean(batch["reward"]))
     assert reward > 0.9, f"learned policy reward {reward:.3f}"

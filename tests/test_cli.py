@@ -10,7 +10,7 @@ import pytest
 
 from cibc_jax import cli, runner
 from cibc_jax import run_dir as rd
-from cibc_jax.config import AgentConfig, TrainConfig
+from cibc_jax.config import CIBCConfig, SACConfig, TrainConfig
 from tiny import TINY, TINY_FLAGS
 
 HERE = os.path.dirname(__file__)
@@ -18,11 +18,12 @@ HERE = os.path.dirname(__file__)
 
 def test_every_config_field_is_a_flag_with_its_default():
     text = " ".join(cli.build_parser().format_help().split())
-    for klass in (TrainConfig, AgentConfig):
+    for klass in (TrainConfig, SACConfig, CIBCConfig):
         for field in dataclasses.fields(klass):
-            if field.name != "agent":
+            if field.name not in ("agent", "cibc"):
                 assert cli._flag(field.name) in text, field.name
     assert "(default: 512)" in text and "--no-style" in text and "--resume" in text
+    assert "--agent" in text and "--no-cibc" in text
 
 
 def test_flags_build_the_config():
@@ -30,9 +31,11 @@ def test_flags_build_the_config():
     assert cli.config_from_flags(args) == TINY
     args = vars(cli.build_parser().parse_args(["--no-style", "--bf16", "--style-alpha", "0.5", "--critic-lr", "2e-4"]))
     cfg = cli.config_from_flags(args)
-    assert not cfg.agent.style and cfg.agent.content and cfg.agent.compute_dtype == "bfloat16"
-    assert cfg.agent.style_alpha == 0.5 and cfg.agent.critic_lr == 2e-4
+    assert not cfg.cibc.style and cfg.cibc.content and cfg.agent.compute_dtype == "bfloat16"
+    assert cfg.cibc.style_alpha == 0.5 and cfg.agent.critic_lr == 2e-4
     assert cfg.batch_size == TrainConfig().batch_size  # defaults live in the dataclass only
+    base = cli.config_from_flags(vars(cli.build_parser().parse_args(["--no-cibc"])))
+    assert base.cibc is None and base.agent == SACConfig()
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -50,6 +53,9 @@ def test_flags_build_the_config():
     (["--task", "walker_fly"], "invalid choice: 'walker_fly'"),
     (["--augment", "crop"], "invalid choice: 'crop'"),
     (["--style-alpha", "lots"], "'uniform' or a number"),
+    (["--no-cibc", "--transfer-every", "5"], "--transfer-every is a CIBC option, and CIBC is off"),
+    (["--no-style", "--no-content"], "for the base agent alone use --no-cibc"),
+    (["--agent", "ppo"], "invalid choice: 'ppo'"),
 ])
 def test_bad_input_is_one_clear_line_and_writes_nothing(argv, message, tmp_path, capsys):
     out = tmp_path / "never"
@@ -95,7 +101,7 @@ def test_a_directory_without_a_checkpoint_does_not_block_a_retry(tmp_path):
     r = rd.RunDir(str(tmp_path / "retry"))
     r.create()
     r.write_config(dataclasses.replace(TINY, frames=4096))  # a start that stopped before its first chunk
-    runner.prepare(TINY, r.path, runner.CIBC(TINY.agent), resume=False, devices="all")
+    runner.prepare(TINY, r.path, runner.make_agent(TINY), resume=False, devices="all")
 
 
 @pytest.mark.slow
@@ -125,4 +131,4 @@ def test_signals_are_acknowledged_at_once_and_a_second_stops_now(tmp_path):
     assert "stopped at once" in text and f"--resume {out}" in text
     assert "final eval return" not in text and "Traceback" not in text
     # What it left behind (a config.json, no checkpoint) does not block the same command again.
-    runner.prepare(TINY, str(out), runner.CIBC(TINY.agent), resume=False, devices="all")
+    runner.prepare(TINY, str(out), runner.make_agent(TINY), resume=False, devices="all")

@@ -3,7 +3,7 @@ import dataclasses
 
 import pytest
 
-from cibc_jax.config import AgentConfig, ConfigError, TrainConfig, differences
+from cibc_jax.config import CIBCConfig, ConfigError, SACConfig, TrainConfig, differences
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -26,31 +26,47 @@ def test_train_config_rejects(kwargs, message):
         TrainConfig(**kwargs)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(transfer_every=0), "transfer_every must be >= 1"),
-    (dict(critic_lr=0.0), "critic_lr must be > 0"),
-    (dict(discount=1.5), r"discount must be in \(0, 1\]"),
-    (dict(log_std_min=3.0), "log_std_min 3.0 must be below"),
-    (dict(augment="crop"), "augment must be one of"),
-    (dict(style_alpha=2.0), "style_alpha must be 'uniform' or in"),
-    (dict(num_conv_layers=0), "num_conv_layers must be >= 1"),
+@pytest.mark.parametrize("klass, kwargs, message", [
+    (CIBCConfig, dict(transfer_every=0), "transfer_every must be >= 1"),
+    (SACConfig, dict(critic_lr=0.0), "critic_lr must be > 0"),
+    (SACConfig, dict(discount=1.5), r"discount must be in \(0, 1\]"),
+    (SACConfig, dict(log_std_min=3.0), "log_std_min 3.0 must be below"),
+    (SACConfig, dict(augment="crop"), "augment must be one of"),
+    (CIBCConfig, dict(style_alpha=2.0), "style_alpha must be 'uniform' or in"),
+    (CIBCConfig, dict(style=False, content=False), "for the base agent alone use --no-cibc"),
+    (SACConfig, dict(num_conv_layers=0), "num_conv_layers must be >= 1"),
 ])
-def test_agent_config_rejects(kwargs, message):
+def test_agent_configs_reject(klass, kwargs, message):
     with pytest.raises(ConfigError, match=message):
-        AgentConfig(**kwargs)
+        klass(**kwargs)
 
 
 def test_min_image_size_follows_the_encoder():
-    assert AgentConfig().min_image_size() == 15  # 15 -> 7 -> 5 -> 3 -> 1
+    assert SACConfig().min_image_size() == 15  # 15 -> 7 -> 5 -> 3 -> 1
     TrainConfig(height=15, width=15)
-    assert TrainConfig(agent=AgentConfig(num_conv_layers=2), height=7, width=7).height == 7
+    assert TrainConfig(agent=SACConfig(num_conv_layers=2), height=7, width=7).height == 7
 
 
 def test_round_trip_and_differences():
-    cfg = TrainConfig(task="cheetah_run", agent=AgentConfig(critic_lr=2e-4))
+    cfg = TrainConfig(task="cheetah_run", agent=SACConfig(critic_lr=2e-4))
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.to_dict()["agent"]["name"] == "sac" and cfg.agent_name == "sac"
+    base_only = dataclasses.replace(cfg, cibc=None)
+    assert TrainConfig.from_dict(base_only.to_dict()) == base_only
     assert cfg.resolved_action_repeat == 4
     with pytest.raises(ConfigError, match="unknown config field.*agent.colour"):
         TrainConfig.from_dict({**cfg.to_dict(), "agent": {"colour": 1}})
+    with pytest.raises(ConfigError, match="unknown agent 'ppo'"):
+        TrainConfig.from_dict({**cfg.to_dict(), "agent": {"name": "ppo"}})
     assert differences(cfg, dataclasses.replace(cfg, seeds=3)) == ["seeds: 1 != 3"]
     assert differences(cfg, cfg) == []
+
+
+def test_configs_written_before_the_agents_were_split_still_read():
+    """Early runs wrote one `agent` entry with SAC's and CIBC's fields and no `cibc` entry."""
+    old = {k: v for k, v in TrainConfig().to_dict().items() if k != "cibc"}
+    old["agent"] = {**{k: v for k, v in old["agent"].items() if k != "name"},
+                    **dataclasses.asdict(CIBCConfig(transfer_every=7))}
+    assert TrainConfig.from_dict(old) == TrainConfig(cibc=CIBCConfig(transfer_every=7))
+    old["agent"].update(style=False, content=False)  # the SAC-AE ablation of those days
+    assert TrainConfig.from_dict(old).cibc is None

@@ -17,7 +17,7 @@ from PIL import Image
 
 from cibc_jax import envs, loop, runner, seeds
 from cibc_jax import run_dir as rd
-from cibc_jax.agent import CIBC
+from cibc_jax.agent import BatchSpec, make_agent, protocol
 from tiny import TINY, without_timings
 
 pytestmark = pytest.mark.slow
@@ -27,6 +27,24 @@ pytestmark = pytest.mark.slow
 def full_run(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("full") / "run")
     return out, runner.train(TINY, out, progress=False, say=lambda _: None)
+
+
+def test_default_agent_metrics_are_pinned(full_run):
+    """CIBC on SAC, the default, reproduces the recorded metrics of this tiny run (the first
+    train row: 33 updates, 3 transfer steps). tests/golden/README.md says when to rewrite them."""
+    path = os.path.join(os.path.dirname(__file__), "golden", f"tiny_default_jax{jax.__version__}.json")
+    if not os.path.exists(path):
+        pytest.skip(f"no pinned metrics for jax {jax.__version__}")
+    with open(path) as f:
+        pinned = json.load(f)["rows"][0]
+    row = without_timings(full_run[1].rows)[0]
+    assert row.keys() == pinned.keys()
+    for name, value in pinned.items():
+        if isinstance(value, list):
+            np.testing.assert_allclose(np.asarray(row[name], float), np.asarray(value, float), rtol=1e-4, atol=1e-6,
+                                       err_msg=name)
+        else:
+            assert row[name] == value, name
 
 
 def test_tiny_run_writes_every_artefact(full_run):
@@ -57,7 +75,7 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
     out = str(tmp_path / "paused")
     first = runner.train(TINY, out, progress=False, stop_after_iterations=64, say=lambda _: None)
     assert not first.complete and first.frames == 1024 and first.checkpoint.endswith("iter_000000064")
-    template = jax.eval_shape(lambda: loop.init_carry(CIBC(TINY.agent), envs.make(TINY.task, **TINY.env_kwargs()),
+    template = jax.eval_shape(lambda: loop.init_carry(make_agent(TINY), envs.make(TINY.task, **TINY.env_kwargs()),
                                                       runner._layout(TINY, runner.make_schedule(TINY),
                                                                      envs.make(TINY.task, **TINY.env_kwargs())),
                                                       TINY.replay_capacity, TINY.seed))
@@ -68,8 +86,8 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
     # Evaluation 0 ran the agent exactly as it was after iteration 64.
     final, _ = rd.RunDir(out).restore(template, TINY)
     frozen = jax.tree.map(lambda x: x[:, 0], final.evals.policy)
-    chex.assert_trees_all_equal(frozen.critic, at_64.agents.critic)
-    chex.assert_trees_all_equal(frozen.actor, at_64.agents.actor)
+    chex.assert_trees_all_equal(frozen.encoder, at_64.agents.base.critic["encoder"])
+    chex.assert_trees_all_equal(frozen.actor, at_64.agents.base.actor)
 
 
 def test_resume_after_a_kill_between_checkpoints_logs_nothing_twice(full_run, tmp_path):
@@ -94,7 +112,7 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
     restarts keyed by the evaluation's index, rolled out here without the training loop."""
     out, result = full_run
     env = envs.make(TINY.task, **TINY.env_kwargs())
-    agent = CIBC(TINY.agent)
+    agent = make_agent(TINY)
     layout = runner._layout(TINY, runner.make_schedule(TINY), env)
     template = jax.eval_shape(lambda: loop.init_carry(agent, env, layout, TINY.replay_capacity, TINY.seed))
     carry, _ = rd.RunDir(out).restore(template, TINY)
@@ -115,8 +133,7 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
 
     eval_rows = [r for r in result.rows if r["kind"] == "eval"]
     for index in (0, 1):
-        frozen = jax.tree.map(lambda x: x[:, index], carry.evals.policy)
-        frozen = seeds.unshare(frozen, agent.shared_axes(frozen))
+        frozen = jax.tree.map(lambda x: x[:, index], carry.evals.policy)  # policy_params, per seed
         expected = episodes(frozen, carry.eval_key, index)
         np.testing.assert_allclose(eval_rows[index]["eval_return"], expected, rtol=1e-4, atol=1e-3)
 
@@ -124,23 +141,28 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
 @dataclasses.dataclass(frozen=True)
 class RandomAgent:
     """A second agent through the same loop: uniform actions, an update that only counts."""
-    batch_keys: tuple = ("reward",)
+    config: tuple = ()
+    batch_spec: BatchSpec = BatchSpec(keys=("reward",))
+    update_block: int = 1
 
     def init(self, key, obs_shape, action_size):
         return {"key": key, "updates": jnp.zeros((), jnp.int32), "action_size": jnp.zeros((action_size,))}
 
-    def act(self, state, obs, key, deterministic=False):
-        shape = obs.shape[:-3] + state["action_size"].shape
+    def policy_params(self, state):
+        return {"action_size": state["action_size"]}
+
+    def act(self, policy, obs, key, deterministic=False):
+        shape = obs.shape[:-3] + policy["action_size"].shape
         return jnp.zeros(shape) if deterministic else jax.random.uniform(key, shape, minval=-1, maxval=1)
 
     def update(self, state, batch, key):
         return {**state, "updates": state["updates"] + 1}, {"mean_reward": jnp.mean(batch["reward"])}
 
+    def update_many(self, state, batches, keys):
+        return protocol.scan_updates(self.update, state, batches, keys)
+
     def shared_axes(self, state):
         return jax.tree.map(lambda _: 0, state)
-
-    def artefact_images(self, state, obs):
-        return {}
 
 
 def test_a_second_agent_plugs_into_the_loop(tmp_path):
@@ -159,7 +181,8 @@ def test_a_second_agent_plugs_into_the_loop(tmp_path):
 def _stats(**overrides):
     base = dict(metric_sums={"critic_loss": np.array([6.0, 9.0]), "style_infonce": np.array([0.0, 0.0])},
                 metric_counts={"critic_loss": np.array([3.0, 3.0]), "style_infonce": np.array([0.0, 0.0])},
-                update_iterations=np.int32(3), return_sum=np.array([30.0, 0.0]), episodes=np.array([2, 0]),
+                update_iterations=np.int32(3), updates=np.int32(3), return_sum=np.array([30.0, 0.0]),
+                episodes=np.array([2, 0]),
                 physics_finite=np.array([True, True]))
     return loop.Stats(**{**base, **overrides})
 

@@ -1,5 +1,6 @@
 """Frames -> iterations: numbers honoured where they fit an iteration, rounded once (and said) where not."""
 import dataclasses
+from fractions import Fraction
 
 from cibc_jax.schedule import make_schedule
 from tiny import TINY
@@ -23,6 +24,24 @@ def test_frames_that_do_not_fit_are_rounded_once_and_said():
     assert s.frames(s.total_iterations) == 2016 and "running 2016 frames" in s.notes[0]
 
 
-def test_updates_per_iteration_round_with_a_note():
+def test_fractional_updates_per_iteration_are_kept_exactly():
     s = make_schedule(dataclasses.replace(TINY, num_envs=3, updates_per_step=0.5))
-    assert s.updates_per_iteration == 2 and "not a whole number" in s.notes[-1]
+    assert s.updates_per_iteration == Fraction(3, 2) and not any("updates" in note for note in s.notes)
+    s = make_schedule(dataclasses.replace(TINY, num_envs=1, updates_per_step=0.5))
+    assert s.updates_per_iteration == Fraction(1, 2)
+    s = make_schedule(dataclasses.replace(TINY, updates_per_step=0.3333333))
+    assert s.updates_per_iteration == 2 * Fraction(1, 3) and "runs as 1/3" in s.notes[-1]
+
+
+def test_updates_this_iteration_honours_any_rate_exactly():
+    import jax.numpy as jnp
+
+    from cibc_jax.loop import updates_this_iteration
+    for rate, expected in [(Fraction(1, 2), [0, 1, 0, 1, 0, 1]), (Fraction(3, 2), [1, 2, 1, 2, 1, 2]),
+                           (Fraction(2, 3), [0, 1, 1, 0, 1, 1]), (Fraction(2), [2] * 6)]:
+        counts = []
+        for i in range(6):
+            every, extra = updates_this_iteration(rate, jnp.int32(i))
+            counts.append(every + int(extra))
+        assert counts == expected, rate
+        assert sum(counts) == 6 * rate  # exactly the rate over whole periods

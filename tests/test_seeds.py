@@ -7,9 +7,10 @@ import pytest
 
 from cibc_jax import agent, seeds
 from cibc_jax.config import ConfigError
-from test_agent import OBS, A, SMALL, make_batch
+from cibc_jax import loop
+from test_agent import OBS, A, make_batch, make_cibc
 
-CIBC = agent.CIBC(agent.AgentConfig(**SMALL, transfer_every=2, encoder_adv_every=2))
+CIBC = make_cibc(transfer_every=2, encoder_adv_every=2)
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +25,8 @@ def batches():
 
 
 def test_init_seeds_stacks_independent_agents_with_one_counter(states):
-    assert states.step.shape == ()
-    kernel = states.critic["encoder"]["conv0"]["kernel"]
+    assert states.step.shape == () and states.base.step.shape == ()
+    kernel = states.base.critic["encoder"]["conv0"]["kernel"]
     chex.assert_shape(kernel, (2, 3, 3, 9, 32))
     assert not np.allclose(kernel[0], kernel[1])
 
@@ -37,7 +38,8 @@ def test_vmap_gives_independent_agents_and_keeps_conds(states, batches):
     new, metrics = jax.jit(update)(states, batches, keys)
     chex.assert_shape(metrics["critic_loss"], (2,))
     assert new.step.shape == () and int(new.step) == 1
-    assert not np.allclose(new.critic["encoder"]["conv0"]["kernel"][0], new.critic["encoder"]["conv0"]["kernel"][1])
+    kernel = new.base.critic["encoder"]["conv0"]["kernel"]
+    assert not np.allclose(kernel[0], kernel[1])
     # Unscheduled parts stay real conditionals under vmap (no select that runs them anyway).
     assert str(jax.make_jaxpr(update)(states, batches, keys)).count("cond[") >= 4
 
@@ -50,11 +52,14 @@ def test_map_equals_each_seed_alone_without_grouped_convs(states, batches):
         new, metrics = mapped(new, batches, jax.random.split(jax.random.PRNGKey(10 + i), 2))
     assert new.step.shape == () and int(new.step) == 3
     for seed in range(2):
-        alone = jax.tree.map(lambda x: x[seed], states.replace(step=None)).replace(step=states.step)
+        alone = seeds.first_seed(jax.tree.map(lambda x: x[seed:seed + 1], states.replace(
+            step=None, base=states.base.replace(step=None))), CIBC.shared_axes(states))
+        alone = alone.replace(step=states.step, base=alone.base.replace(step=states.base.step))
         for i in range(3):
             keys = jax.random.split(jax.random.PRNGKey(10 + i), 2)
             alone, _ = alone_update(alone, jax.tree.map(lambda x: x[seed], batches), keys[seed])
-        chex.assert_trees_all_close(jax.tree.map(lambda x: x[seed], new.critic), alone.critic, rtol=1e-5, atol=1e-6)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[seed], new.base.critic), alone.base.critic,
+                                    rtol=1e-5, atol=1e-6)
         chex.assert_trees_all_close(jax.tree.map(lambda x: x[seed], new.style), alone.style, rtol=1e-5, atol=1e-6)
     keys = jax.random.split(jax.random.PRNGKey(4), 2)
     mapped_jaxpr = str(jax.make_jaxpr(seeds.update_seeds("map", CIBC))(states, batches, keys))
@@ -70,10 +75,11 @@ def test_map_equals_each_seed_alone_without_grouped_convs(states, batches):
 @pytest.mark.parametrize("kind", seeds.KINDS)
 def test_act_over_seeds_uses_each_seeds_agent(states, batches, kind):
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
-    actions = seeds.act_seeds(kind, CIBC, deterministic=True)(states, batches["obs"], keys)
+    policies = loop.policies(CIBC, states, 2)
+    actions = seeds.act_seeds(kind, CIBC, deterministic=True)(policies, batches["obs"], keys)
     chex.assert_shape(actions, (2, batches["obs"].shape[1], A))
     for seed in range(2):
-        alone = jax.tree.map(lambda x: x[seed], states.replace(step=None)).replace(step=states.step)
+        alone = jax.tree.map(lambda x: x[seed], policies)
         chex.assert_trees_all_close(actions[seed], CIBC.act(alone, batches["obs"][seed], keys[seed], True),
                                     rtol=1e-5, atol=1e-6)
 

@@ -1,5 +1,5 @@
 """The tiny training config the loop tests share (not a test module: helpers import it too)."""
-from cibc_jax.config import AgentConfig, TrainConfig
+from cibc_jax.config import CIBCConfig, SACConfig, TrainConfig
 
 # cartpole at 32x32: the cheapest task to compile. 2 seeds x 2 envs, 16 frames per iteration,
 # 128 iterations; evaluations after iterations 64 and 128; checkpoints every 32 iterations.
@@ -7,7 +7,8 @@ TINY = TrainConfig(task="cartpole_balance", action_repeat=8, frames=2048, seeds=
                    batch_size=32,
                    replay_capacity=2000, updates_per_step=0.5, eval_every=1024, eval_episodes=2, ckpt_every=512,
                    keep_checkpoints=2, height=32, width=32,
-                   agent=AgentConfig(hidden_dim=64, transfer_channels=8, transfer_every=10, encoder_adv_every=10))
+                   agent=SACConfig(hidden_dim=64), cibc=CIBCConfig(transfer_channels=8, transfer_every=10,
+                                                                   encoder_adv_every=10))
 
 # The same run as command-line flags.
 TINY_FLAGS = ["--task", "cartpole_balance", "--action-repeat", "8", "--frames", "2048", "--seeds", "2", "--num-envs", "2",

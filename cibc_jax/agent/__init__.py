@@ -1,9 +1,20 @@
-"""The CIBC agent as pure functions (`init`, `update`, `act`), and the agent protocol the loop takes."""
-from cibc_jax.agent.cibc import CIBC, transfer_images
-from cibc_jax.agent.protocol import REPLAY_BATCH_KEYS, Agent, check_agent
-from cibc_jax.agent.state import AgentState, count_params, init
-from cibc_jax.agent.updates import act, update
-from cibc_jax.config import AgentConfig
+"""Agents as composable parts: base algorithms (SAC) and CIBC as a wrapper over any of them.
 
-__all__ = ["REPLAY_BATCH_KEYS", "Agent", "AgentConfig", "AgentState", "CIBC", "act", "check_agent", "count_params",
-           "init", "transfer_images", "update"]
+Every agent follows `cibc_jax.agent.Agent` (pure `init` / `act` / `update` over an explicit
+state pytree); `make_agent(train_config)` builds the one a run describes.
+"""
+from cibc_jax.agent.cibc import CIBC, CIBCState, transfer_images
+from cibc_jax.agent.protocol import REPLAY_KEYS, Agent, BatchSpec, check_agent
+from cibc_jax.agent.registry import BASE_AGENTS, make_agent
+from cibc_jax.agent.sac import SAC, SACState
+from cibc_jax.config import CIBCConfig, SACConfig
+
+
+def count_params(tree) -> int:
+    """The number of scalars in a pytree (parameters, say)."""
+    import jax
+    return int(sum(x.size for x in jax.tree.leaves(tree)))
+
+
+__all__ = ["Agent", "BASE_AGENTS", "BatchSpec", "CIBC", "CIBCConfig", "CIBCState", "REPLAY_KEYS", "SAC",
+           "SACConfig", "SACState", "check_agent", "count_params", "make_agent", "transfer_images"]

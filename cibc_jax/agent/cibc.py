@@ -1,49 +1,237 @@
-"""CIBC as an `Agent`: the protocol's methods over `AgentState`, and the transfer-image picture."""
+"""CIBC as a wrapper over a base agent: the style and content transfer networks, their InfoNCE
+updates and the encoder's adversarial term, added to any agent that exposes its encoder.
+
+`CIBC(base, config)` follows the `Agent` protocol. What it needs of `base` (SAC does it):
+`features(encoder_params, images)` (G_f), `encoder_params(state)`, `encoder_view(obs, key)`
+(the images G_f trains on), `feature_dim`, `compute_dtype`, `update_block`, and
+`update_with_encoder_term(state, batch, keys, position, extra_params, extra_loss)`, which runs one
+base update whose encoder objective also holds `extra_loss` and steps `extra_params` with the
+encoder's optimiser.
+
+Every `encoder_adv_every` updates the encoder's objective gains L_total (eqs. 13-15) and W_s
+trains with it, in the base's critic optimiser (as the single agent this wrapper was split from
+did); every `transfer_every` updates, after the base update, G_fs takes a gradient
+*ascent* step on the style InfoNCE (eq. 9) and G_fc (with W_c) a descent step on the content
+InfoNCE (eq. 12), against the encoder as it now is.
+"""
 from __future__ import annotations
 
 import dataclasses
+import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
+import optax
+from flax import struct
 
-from cibc_jax.agent import state as agent_state
-from cibc_jax.agent import updates
-from cibc_jax.agent.contrastive import content_randomize, style_randomize
-from cibc_jax.agent.losses import to_unit
-from cibc_jax.agent.protocol import REPLAY_BATCH_KEYS
-from cibc_jax.config import AgentConfig
+from cibc_jax.agent.cibc_losses import make_cibc_losses
+from cibc_jax.agent.contrastive import content_randomize, info_nce_loss, style_randomize
+from cibc_jax.agent.protocol import blocked_updates
+from cibc_jax.agent.sac import SAC, init_keys, update_keys, when
+from cibc_jax.agent.sac_losses import to_unit
+from cibc_jax.config import CIBCConfig
+from cibc_jax.networks import TransferNet
+
+Params = Any
+
+
+class CIBCState(struct.PyTreeNode):
+    """The base agent's state and CIBC's own parts. `w_style` is the style InfoNCE's bilinear W_s
+    (trained with G_f); `style` holds G_fs (`net`); `content` holds G_fc (`net`) and its bilinear
+    W_c (`w`). A disabled branch is None: no parameters, no compute. `step` counts updates and
+    stays unbatched when seeds run together."""
+    base: Any
+    w_style: jax.Array | None   # its optimiser state is in the base's critic optimiser state
+    style: Params | None
+    style_opt_state: Any
+    content: Params | None
+    content_opt_state: Any
+    step: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class CIBCParts:
+    transfer: TransferNet
+    style_opt: optax.GradientTransformation
+    content_opt: optax.GradientTransformation
+    losses: Any
+
+
+@functools.lru_cache(maxsize=None)
+def cibc_parts(config: CIBCConfig, base) -> CIBCParts:
+    """The transfer-net module, CIBC's optimisers and losses for a config over `base`, built once."""
+    transfer = TransferNet(config.transfer_channels, config.transfer_layers, base.compute_dtype)
+    return CIBCParts(transfer=transfer,
+                     style_opt=optax.adam(config.style_lr), content_opt=optax.adam(config.content_lr),
+                     losses=make_cibc_losses(config, transfer, base.features))
+
+
+def _due(step: jax.Array, every: int) -> jax.Array:
+    return (step % every) == 0
+
+
+def _bilinear(key, dim):
+    # CURL initialises W uniformly at random.
+    return jax.random.uniform(key, (dim, dim))
 
 
 @dataclasses.dataclass(frozen=True)
 class CIBC:
-    """Contrastive Inductive Bias Controlling Networks on SAC (see docs/DESIGN.md)."""
+    """Contrastive Inductive Bias Controlling Networks on a base agent (see docs/DESIGN.md)."""
 
-    config: AgentConfig = AgentConfig()
-    batch_keys: tuple[str, ...] = REPLAY_BATCH_KEYS
+    base: Any = SAC()
+    config: CIBCConfig = CIBCConfig()
 
-    def init(self, key, obs_shape, action_size) -> agent_state.AgentState:
-        return agent_state.init(key, obs_shape, action_size, self.config)
+    @property
+    def parts(self) -> CIBCParts:
+        return cibc_parts(self.config, self.base)
 
-    def act(self, state, obs, key, deterministic: bool = False):
-        return updates.act(state, obs, key, deterministic)
-
-    def update(self, state, batch, key):
-        return updates.update(state, batch, key)
+    @property
+    def batch_spec(self):
+        return self.base.batch_spec
 
     @property
     def update_block(self) -> int:
-        """`update_many` takes blocks of this many updates (the actor/target period)."""
-        return updates.block_size(self.config)
+        return self.base.update_block
 
-    def update_many(self, state, batches, keys):
-        return updates.update_many(state, batches, keys)
+    def metric_names(self) -> dict:
+        """CIBC's metrics by the part that computes them (zero where it did not run; `counts` says)."""
+        c = self.config
+        adversarial = ["adv_total"] + (["adv_style"] if c.style else []) + (["adv_content"] if c.content else [])
+        transfer = (["style_infonce"] if c.style else []) + (["content_infonce"] if c.content else [])
+        return {"adversarial": adversarial, "transfer": transfer}
 
-    def shared_axes(self, state):
-        # Seeds update in lockstep; one unbatched counter keeps the schedule's conds real conds.
-        return jax.tree.map(lambda _: 0, state).replace(step=None)
+    # ---------------------------------------------------------------- the Agent protocol
+    def init(self, key, obs_shape, action_size) -> CIBCState:
+        base = self.base.init(key, obs_shape, action_size)
+        p, c = self.parts, self.config
+        keys = init_keys(key)
+        image = jnp.zeros((1,) + tuple(obs_shape), jnp.float32)
+        dim = self.base.feature_dim
+        w_style = _bilinear(keys[2], dim) if c.style else None
+        style = {"net": p.transfer.init(keys[4], image)["params"]} if c.style else None
+        content = ({"net": p.transfer.init(keys[5], image)["params"], "w": _bilinear(keys[6], dim)}
+                   if c.content else None)
+        if c.style:  # W_s trains in the base's critic optimiser
+            m, _ = self.base.parts(int(action_size))
+            base = base.replace(critic_opt_state=m.critic_opt.init({**base.critic, "w_style": w_style}))
+        return CIBCState(base=base, w_style=w_style, style=style, style_opt_state=p.style_opt.init(style) if c.style else None,
+                         content=content, content_opt_state=p.content_opt.init(content) if c.content else None,
+                         step=jnp.zeros((), jnp.int32))
 
-    def artefact_images(self, state, obs):
-        return transfer_images(state, obs)
+    def policy_params(self, state: CIBCState):
+        return self.base.policy_params(state.base)
+
+    def act(self, policy, obs, key, deterministic: bool = False):
+        return self.base.act(policy, obs, key, deterministic)
+
+    def update(self, state: CIBCState, batch: dict, key):
+        return self.update_at(state, batch, key, None)
+
+    def update_many(self, state: CIBCState, batches: dict, keys):
+        return blocked_updates(self.update_at, self.update_block, state, batches, keys)
+
+    def shared_axes(self, state: CIBCState):
+        axes = jax.tree.map(lambda _: 0, state).replace(step=None)
+        return axes.replace(base=self.base.shared_axes(state.base))
+
+    def pictures(self, state: CIBCState, obs):
+        """The optional picture hook: what the transfer networks make of `obs`."""
+        return transfer_images(self, state, obs)
+
+    # ---------------------------------------------------------------- one update
+    def update_at(self, state: CIBCState, batch: dict, key, position):
+        c, p = self.config, self.parts
+        step = state.step + 1
+        keys = update_keys(key)
+        names = self.metric_names()
+        # The images G_f trains on in this update (for SAC with `augment=shift`, the critic's shifted obs).
+        images = to_unit(self.base.encoder_view(batch["obs"], jax.random.split(keys["augment"])[0]))
+
+        def base_part(s, with_adversary: bool):
+            extra = {"w_style": s.w_style} if c.style else {}
+            base, metrics, stepped = self.base.update_with_encoder_term(
+                s.base, batch, keys, position, extra, self.adversary(state) if with_adversary else None)
+            metrics = {**{k: jnp.zeros(()) for k in names["adversarial"]}, **metrics}
+            return s.replace(base=base, step=step, w_style=stepped.get("w_style")), metrics
+
+        def transfer_part(s, run_it: bool):
+            if not run_it:
+                return s, {k: jnp.zeros(()) for k in names["transfer"]}
+            return self.transfer_step(s, images, keys["style"], keys["content"])
+
+        def path(with_adversary: bool, with_transfer: bool):
+            s, metrics = base_part(state, with_adversary)
+            s, transfer_metrics = transfer_part(s, with_transfer)
+            return s, {**metrics, **transfer_metrics}
+
+        if c.encoder_adv_every == c.transfer_every:
+            # One cond per update: the adversarial term and the transfer step fall on the same steps.
+            new, metrics = jax.lax.cond(_due(step, c.transfer_every), lambda _: path(True, True),
+                                        lambda _: path(False, False), None)
+        else:
+            new, metrics = jax.lax.cond(_due(step, c.encoder_adv_every), lambda _: path(True, False),
+                                        lambda _: path(False, False), None)
+            new, transfer_metrics = jax.lax.cond(_due(step, c.transfer_every), lambda s: transfer_part(s, True),
+                                                 lambda s: transfer_part(s, False), new)
+            metrics = {**metrics, **transfer_metrics}
+        adversarial_ran = _due(step, c.encoder_adv_every).astype(jnp.float32)
+        transfer_ran = _due(step, c.transfer_every).astype(jnp.float32)
+        metrics["counts"] = {**metrics["counts"], **{k: adversarial_ran for k in names["adversarial"]},
+                             **{k: transfer_ran for k in names["transfer"]}}
+        return new, metrics
+
+
+    def adversary(self, state: CIBCState):
+        """L_total (eqs. 13-15) as the base's encoder term: `(encoder_params, {"w_style": W_s}, obs, key)
+        -> (loss, metrics)`, with `state`'s transfer nets held fixed."""
+        p = self.parts
+
+        def loss(encoder_params, extra, obs, key):
+            return p.losses.adversarial_loss(encoder_params, extra.get("w_style"), state.style, state.content,
+                                             to_unit(obs), key)
+        return loss
+
+    def transfer_step(self, s: CIBCState, images, style_key, content_key):
+        """One step of each transfer net (eqs. 9 and 12) against the encoder as it is in `s`:
+        (state, {"style_infonce", "content_infonce"})."""
+        c, p = self.config, self.parts
+        encoder = jax.lax.stop_gradient(self.base.encoder_params(s.base))
+        out = {}
+        if c.style:
+            style, opt, out["style_infonce"] = style_update(p, s, encoder, jax.lax.stop_gradient(s.w_style),
+                                                            images, style_key)
+            s = s.replace(style=style, style_opt_state=opt)
+        if c.content:
+            content, opt, out["content_infonce"] = content_update(p, s, encoder, images, content_key)
+            s = s.replace(content=content, content_opt_state=opt)
+        return s, out
+
+
+def style_loss(parts: CIBCParts, style_params, encoder, w_style, images, key) -> jax.Array:
+    """The style InfoNCE (eq. 9) as a function of G_fs."""
+    return info_nce_loss(parts.losses.style_logits(encoder, w_style, style_params, images, key))
+
+
+def content_loss(parts: CIBCParts, content_params, encoder, images, key) -> jax.Array:
+    """The content InfoNCE (eq. 12) as a function of G_fc and W_c."""
+    return info_nce_loss(parts.losses.content_logits(encoder, content_params, images, key))
+
+
+def style_update(parts: CIBCParts, state: CIBCState, encoder, w_style, images, key):
+    """Gradient *ascent* on the style InfoNCE: theta_s <- theta_s + lambda_s grad L_style."""
+    loss, grads = jax.value_and_grad(lambda q: style_loss(parts, q, encoder, w_style, images, key))(state.style)
+    grads = jax.tree.map(jnp.negative, grads)
+    updates, opt_state = parts.style_opt.update(grads, state.style_opt_state, state.style)
+    return optax.apply_updates(state.style, updates), opt_state, loss
+
+
+def content_update(parts: CIBCParts, state: CIBCState, encoder, images, key):
+    """Gradient descent of G_fc and W_c on the content InfoNCE."""
+    loss, grads = jax.value_and_grad(lambda q: content_loss(parts, q, encoder, images, key))(state.content)
+    updates, opt_state = parts.content_opt.update(grads, state.content_opt_state, state.content)
+    return optax.apply_updates(state.content, updates), opt_state, loss
 
 
 def _display(x: jax.Array) -> jax.Array:
@@ -54,19 +242,20 @@ def _display(x: jax.Array) -> jax.Array:
     return jnp.round((x - lo) / jnp.maximum(hi - lo, 1e-8) * 255).astype(jnp.uint8)
 
 
-def transfer_images(state: agent_state.AgentState, obs: jax.Array) -> dict[str, jax.Array]:
+def transfer_images(agent: CIBC, state: CIBCState, obs: jax.Array) -> dict[str, jax.Array]:
     """What the transfer networks make of `obs` (B, H, W, C) uint8, each row restyled by another row.
 
-    `style (SR)`: SR(G_fs(x_i), G_fs(x_{B-1-i})) at alpha = 0.5 (eqs. 2-6);
-    `content (CR)`: CR(G_fc(x_i), G_fc(x_{B-1-i})) (eq. 10). Newest frame, display-scaled.
+    `style (SR)`: SR(G_fs(x_i), G_fs(x_{B-1-i})) at alpha = 0.5 (eqs. 2-6): row i's content with
+    statistics halfway to row B-1-i's; `content (CR)`: CR(G_fc(x_i), G_fc(x_{B-1-i})) (eq. 10): row
+    B-1-i's content with row i's statistics. Newest frame, display-scaled.
     """
-    m, eps = state.modules, state.config.norm_eps
+    p, eps = agent.parts, agent.config.norm_eps
     images = to_unit(obs)
     out = {}
     if state.style is not None:
-        y = m.transfer.apply({"params": state.style["net"]}, images)
+        y = p.transfer.apply({"params": state.style["net"]}, images)
         out["style (SR)"] = _display(style_randomize(y, y[::-1], 0.5, eps))
     if state.content is not None:
-        y = m.transfer.apply({"params": state.content["net"]}, images)
+        y = p.transfer.apply({"params": state.content["net"]}, images)
         out["content (CR)"] = _display(content_randomize(y, y[::-1], eps))
     return out

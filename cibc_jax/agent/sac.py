@@ -1,0 +1,296 @@
+"""SAC with a pixel encoder: the base agent CIBC was shown on (SAC-AE's agent without the decoder).
+
+One update (CURL's schedule): every update the critic (twin Q, soft Bellman residual), which
+trains the encoder G_f; every `actor_update_every` updates the actor and the temperature, on
+the critic step's stop-gradient features; every `target_update_every` updates the target
+critic (tau 0.01, encoder tau 0.05). `update_many` runs blocks of L = lcm(actor, target period)
+updates with that schedule as static structure instead of a `lax.cond` per part.
+
+`SAC` also exposes its encoder (`features`, `encoder_params`, `with_encoder_params`,
+`encoder_view`), which is what the CIBC wrapper (`agent.cibc`) needs of a base agent.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from cibc_jax.agent.augment import random_shift
+from cibc_jax.agent.protocol import BatchSpec, blocked_updates
+from cibc_jax.agent.sac_losses import make_sac_losses
+from cibc_jax.config import SACConfig
+from cibc_jax.networks import Actor, Critic, Encoder
+from cibc_jax.networks.actor_critic import sample_tanh_gaussian
+
+Params = Any
+
+
+@dataclasses.dataclass(frozen=True)
+class SACModules:
+    """The Flax modules and optax optimisers a config implies (static, hashable)."""
+    encoder: Encoder
+    critic: Critic
+    actor: Actor
+    critic_opt: optax.GradientTransformation
+    actor_opt: optax.GradientTransformation
+    alpha_opt: optax.GradientTransformation
+
+
+def compute_dtype(config) -> jnp.dtype:
+    return jnp.bfloat16 if config.compute_dtype == "bfloat16" else jnp.float32
+
+
+@functools.lru_cache(maxsize=None)
+def sac_parts(config: SACConfig, action_size: int):
+    """(modules, losses) for a config and action size, built once (configs are hashable)."""
+    dtype = compute_dtype(config)
+    m = SACModules(
+        encoder=Encoder(config.num_filters, config.num_conv_layers, config.feature_dim, dtype, config.conv_impl),
+        critic=Critic(config.hidden_dim, config.hidden_layers, dtype),
+        actor=Actor(action_size, config.hidden_dim, config.hidden_layers, config.log_std_min,
+                    config.log_std_max, dtype),
+        critic_opt=optax.adam(config.critic_lr),
+        actor_opt=optax.adam(config.actor_lr),
+        alpha_opt=optax.adam(config.alpha_lr, b1=config.alpha_beta1))
+    return m, make_sac_losses(config, m, action_size)
+
+
+class SACState(struct.PyTreeNode):
+    """Everything SAC learns and counts. `critic` holds G_f (`encoder`) and the twin Q heads (`q`);
+    `step` counts updates and stays unbatched when seeds run together (`SAC.shared_axes`)."""
+    critic: Params
+    critic_target: Params
+    actor: Params
+    log_alpha: jax.Array
+    critic_opt_state: Any
+    actor_opt_state: Any
+    alpha_opt_state: Any
+    step: jax.Array
+    action_size: int = struct.field(pytree_node=False)
+
+
+class SACPolicy(struct.PyTreeNode):
+    """What acting reads: the encoder and the actor."""
+    encoder: Params
+    actor: Params
+    action_size: int = struct.field(pytree_node=False)
+
+
+def _due(step: jax.Array, every: int) -> jax.Array:
+    return (step % every) == 0
+
+
+def _soft_update(target, online, tau: float):
+    return jax.tree.map(lambda t, o: (1 - tau) * t + tau * o, target, online)
+
+
+def when(due, run: Callable, skip: Callable, operand=None):
+    """`lax.cond` where `due` is traced; a plain Python branch where the schedule makes it static."""
+    if isinstance(due, bool):
+        return run(operand) if due else skip(operand)
+    return jax.lax.cond(due, run, skip, operand)
+
+
+def update_keys(key: jax.Array) -> dict:
+    """One update's keys. The split is into five so that CIBC on SAC (`agent.cibc`, which takes
+    the last two for its transfer steps) draws exactly what the single fused agent drew."""
+    k_aug, k_critic, k_actor, k_style, k_content = jax.random.split(key, 5)
+    return dict(augment=k_aug, critic=k_critic, actor=k_actor, style=k_style, content=k_content)
+
+
+def init_keys(key: jax.Array) -> jax.Array:
+    """Init keys: SAC takes 0 (encoder), 1 (Q heads) and 3 (actor); CIBC 2, 4, 5 and 6."""
+    return jax.random.split(key, 7)
+
+
+@dataclasses.dataclass(frozen=True)
+class SAC:
+    """SAC + pixel encoder (see the module docstring); the `Agent` protocol and CIBC's encoder hooks."""
+
+    config: SACConfig = SACConfig()
+
+    @property
+    def batch_spec(self) -> BatchSpec:
+        return BatchSpec(keys=("obs", "next_obs", "action", "reward", "terminal"), n_step=1,
+                         discount=self.config.discount)
+
+    @property
+    def update_block(self) -> int:
+        """L = lcm(actor_update_every, target_update_every): the period of the actor/target schedule."""
+        return math.lcm(self.config.actor_update_every, self.config.target_update_every)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.config.feature_dim
+
+    @property
+    def compute_dtype(self) -> jnp.dtype:
+        return compute_dtype(self.config)
+
+    def parts(self, action_size: int):
+        return sac_parts(self.config, action_size)
+
+    # ---------------------------------------------------------------- the Agent protocol
+    def init(self, key, obs_shape, action_size) -> SACState:
+        if len(obs_shape) != 3:
+            raise ValueError(f"obs_shape must be (height, width, channels), got {obs_shape}")
+        if action_size < 1:
+            raise ValueError(f"action_size must be >= 1, got {action_size}")
+        m, _ = self.parts(int(action_size))
+        keys = init_keys(key)
+        image = jnp.zeros((1,) + tuple(obs_shape), jnp.float32)
+        features = jnp.zeros((1, self.config.feature_dim))
+        action = jnp.zeros((1, action_size))
+        critic = {"encoder": m.encoder.init(keys[0], image)["params"],
+                  "q": m.critic.init(keys[1], features, action)["params"]}
+        actor = m.actor.init(keys[3], features)["params"]
+        log_alpha = jnp.log(jnp.asarray(self.config.init_temperature, jnp.float32))
+        return SACState(critic=critic, critic_target=jax.tree.map(jnp.copy, critic), actor=actor,
+                        log_alpha=log_alpha, critic_opt_state=m.critic_opt.init(critic),
+                        actor_opt_state=m.actor_opt.init(actor), alpha_opt_state=m.alpha_opt.init(log_alpha),
+                        step=jnp.zeros((), jnp.int32), action_size=int(action_size))
+
+    def policy_params(self, state: SACState) -> SACPolicy:
+        return SACPolicy(encoder=state.critic["encoder"], actor=state.actor, action_size=state.action_size)
+
+    def act(self, policy: SACPolicy, obs, key, deterministic: bool = False):
+        m, _ = self.parts(policy.action_size)
+        features = m.encoder.apply({"params": policy.encoder}, obs)
+        mean, log_std = m.actor.apply({"params": policy.actor}, features)
+        if deterministic:
+            return jnp.tanh(mean)
+        return sample_tanh_gaussian(key, mean, log_std)[0]
+
+    def update(self, state: SACState, batch: dict, key) -> tuple[SACState, dict]:
+        return self.update_at(state, batch, key, None)
+
+    def update_many(self, state: SACState, batches: dict, keys) -> tuple[SACState, dict]:
+        return blocked_updates(self.update_at, self.update_block, state, batches, keys)
+
+    def shared_axes(self, state: SACState):
+        # Seeds update in lockstep; one unbatched counter keeps the schedule's conds real conds.
+        return jax.tree.map(lambda _: 0, state).replace(step=None)
+
+    # ---------------------------------------------------------------- what CIBC needs of a base
+    def features(self, encoder_params, images, action_size: int = 1):
+        """G_f: images (..., H, W, C), uint8 pixels or float maps in pixel/255 units -> (..., D)."""
+        m, _ = self.parts(action_size)
+        return m.encoder.apply({"params": encoder_params}, images)
+
+    def encoder_params(self, state: SACState):
+        return state.critic["encoder"]
+
+    def encoder_view(self, obs, key):
+        """The images the encoder trains on for replay observations `obs` (the update's augmentation)."""
+        return augment_images(self.config, obs, key)
+
+    # ---------------------------------------------------------------- one update
+    def update_at(self, state: SACState, batch: dict, key, position: int | None):
+        """One update; `position` is its place in a static block (`blocked_updates`) or None."""
+        new, metrics, _ = self.update_with_encoder_term(state, batch, update_keys(key), position, None, None)
+        return new, metrics
+
+    def update_with_encoder_term(self, state: SACState, batch: dict, keys: dict, position, extra_params, extra_loss):
+        """One update (its keys from `update_keys`) whose critic objective also holds
+        `extra_loss(encoder_params, extra_params, obs, key) -> (loss, metrics)` (None: none).
+        `extra_params` (a dict) train with G_f in the critic's optimiser, whose state must hold them.
+        Returns (state, metrics, extra_params after the step)."""
+        config = self.config
+        m, losses = self.parts(state.action_size)
+        step = state.step + 1
+        batch = augment_batch(config, batch, keys["augment"])
+        if position is None:
+            actor_due, target_due = _due(step, config.actor_update_every), _due(step, config.target_update_every)
+        else:  # static inside a block that starts at a multiple of the block size
+            actor_due = (position + 1) % config.actor_update_every == 0
+            target_due = (position + 1) % config.target_update_every == 0
+
+        critic, critic_opt_state, aux, features, extra_stepped = self.critic_step(
+            state, batch, keys["critic"], extra_params, extra_loss)
+
+        def actor_run(_):
+            return actor_update(m, losses, state, critic, features, keys["actor"])
+
+        def actor_skip(_):
+            zero = jnp.zeros(())
+            return (state.actor, state.actor_opt_state, state.log_alpha, state.alpha_opt_state,
+                    {k: zero for k in ACTOR_METRICS})
+
+        actor, actor_opt_state, log_alpha, alpha_opt_state, actor_metrics = when(actor_due, actor_run, actor_skip)
+
+        def target_run(_):
+            return {"encoder": _soft_update(state.critic_target["encoder"], critic["encoder"], config.encoder_tau),
+                    "q": _soft_update(state.critic_target["q"], critic["q"], config.critic_tau)}
+
+        critic_target = when(target_due, target_run, lambda _: state.critic_target)
+        new = state.replace(critic=critic, critic_target=critic_target, actor=actor, log_alpha=log_alpha,
+                            critic_opt_state=critic_opt_state, actor_opt_state=actor_opt_state,
+                            alpha_opt_state=alpha_opt_state, step=step)
+        actor_ran = jnp.asarray(actor_due, jnp.float32)
+        metrics = {**aux, **actor_metrics, "alpha": jnp.exp(log_alpha),
+                   "counts": {k: actor_ran for k in ACTOR_METRICS}}
+        return new, metrics, extra_stepped
+
+    def critic_step(self, state: SACState, batch: dict, key, extra_params=None, extra_loss=None):
+        """One critic optimiser step (SAC eq. 5; trains G_f), with `extra_loss` added to its objective
+        (see `update_with_encoder_term`): (critic, optimiser state, metrics, stop-gradient features of
+        `obs` for the actor step, extra_params after the step)."""
+        m, losses = self.parts(state.action_size)
+        k_critic, k_extra = jax.random.split(key)
+
+        def objective(params):
+            loss, aux = losses.critic_loss(params, state.critic_target, state.actor, state.log_alpha, batch, k_critic)
+            if extra_loss is not None:
+                extra = {name: params[name] for name in extra_params}
+                more, more_metrics = extra_loss(params["encoder"], extra, batch["obs"], k_extra)
+                loss, aux = loss + more, {**aux, **more_metrics}
+            return loss, aux
+
+        params = {**state.critic, **(extra_params or {})}
+        grads, aux = jax.grad(objective, has_aux=True)(params)
+        features = aux.pop("features")
+        # Extra parameters train with G_f, in the critic's optimiser (its state holds them too).
+        updates, critic_opt_state = m.critic_opt.update(grads, state.critic_opt_state, params)
+        stepped = optax.apply_updates(params, updates)
+        extra_stepped = {name: stepped.pop(name) for name in (extra_params or {})}
+        return stepped, critic_opt_state, aux, features, extra_stepped
+
+
+ACTOR_METRICS = ("actor_loss", "entropy", "alpha_loss")
+
+
+def actor_update(m: SACModules, losses, state: SACState, critic, features, key):
+    """One actor step and one temperature step against `critic`'s Q heads, on encoder features
+    of `obs` computed by the critic step (DrQ-v2's reuse; docs/DESIGN.md)."""
+    (loss, aux), grads = jax.value_and_grad(losses.actor_loss, has_aux=True)(
+        state.actor, critic, state.log_alpha, features, key)
+    updates, actor_opt_state = m.actor_opt.update(grads, state.actor_opt_state, state.actor)
+    actor = optax.apply_updates(state.actor, updates)
+    a_loss, a_grad = jax.value_and_grad(losses.alpha_loss)(state.log_alpha, aux["log_prob"])
+    a_updates, alpha_opt_state = m.alpha_opt.update(a_grad, state.alpha_opt_state, state.log_alpha)
+    log_alpha = optax.apply_updates(state.log_alpha, a_updates)
+    return actor, actor_opt_state, log_alpha, alpha_opt_state, {
+        "actor_loss": loss, "entropy": aux["entropy"], "alpha_loss": a_loss}
+
+
+def augment_images(config, obs, key):
+    """With `augment='shift'` DrQ's random shift of a batch of images; otherwise the images."""
+    if config.augment != "shift":
+        return obs
+    return random_shift(key, obs, config.shift_pad)
+
+
+def augment_batch(config, batch: dict, key: jax.Array) -> dict:
+    """The batch every loss of one update sees: with `augment='shift'`, DrQ's random shift of
+    `obs` and, independently, of `next_obs`; otherwise the batch itself."""
+    if config.augment != "shift":
+        return batch
+    k_obs, k_next = jax.random.split(key)
+    return {**batch, "obs": random_shift(k_obs, batch["obs"], config.shift_pad),
+            "next_obs": random_shift(k_next, batch["next_obs"], config.shift_pad)}
