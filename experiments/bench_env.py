@@ -35,6 +35,28 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def rollout_function(env, mode: str, n: int, steps: int):
+    """`rollout(states, key) -> states`: `steps` agent steps of `n` envs under random actions, with
+    rendering (`mode='render'`, the full `Env.step`) or physics alone. The states are an argument."""
+    import jax
+
+    def physics_step(state, action):
+        def control(data, _):
+            return env.sim.control_step(data, action), None
+        data, _ = jax.lax.scan(control, state.data, length=env.action_repeat)
+        return state.replace(data=data)
+
+    step = jax.vmap(physics_step if mode == "physics" else env.step)
+
+    def rollout(s, key):
+        def body(carry, k):
+            a = jax.random.uniform(k, (n, env.action_size), minval=-1, maxval=1)
+            return step(carry, a), None
+        s, _ = jax.lax.scan(body, s, jax.random.split(key, steps))
+        return s
+    return rollout
+
+
 def main(argv=None):
     args = parse_args(argv)
     if args.command_buffer:  # must be set before jax initialises its backend
@@ -55,25 +77,10 @@ def main(argv=None):
         env = envs.make(task, height=args.size, width=args.size, iterations=args.iterations,
                         ls_iterations=args.ls_iterations)
 
-        def physics_step(state, action):
-            def control(data, _):
-                return env.sim.control_step(data, action), None
-            data, _ = jax.lax.scan(control, state.data, length=env.action_repeat)
-            return state.replace(data=data)
-
         for n in args.envs:
             states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
             for mode in args.modes:
-                step = jax.vmap(physics_step if mode == "physics" else env.step)
-
-                @jax.jit
-                def rollout(s, key):
-                    def body(carry, k):
-                        a = jax.random.uniform(k, (n, env.action_size), minval=-1, maxval=1)
-                        return step(carry, a), None
-                    s, _ = jax.lax.scan(body, s, jax.random.split(key, args.steps))
-                    return s
-
+                rollout = jax.jit(rollout_function(env, mode, n, args.steps))
                 t, compile_s, _ = timing.time_call(lambda s: rollout(s, jax.random.PRNGKey(1)), states,
                                                    repeats=args.repeats, donate=True)
                 agent_sps = n * args.steps / t

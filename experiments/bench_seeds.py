@@ -38,6 +38,22 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def update_cycle(kind: str, agent, seeds_count: int, cycle: int):
+    """`run(states, batches, key)`: `cycle` lockstep updates of every seed; batches are an argument
+    (not a captured constant)."""
+    import jax
+
+    from cibc_jax import seeds
+    step = seeds.update_seeds(kind, agent)
+
+    def run(states, batches, key):
+        def body(st, kk):
+            st, m = step(st, batches, jax.random.split(kk, seeds_count))
+            return st, m["critic_loss"]
+        return jax.lax.scan(body, states, jax.random.split(key, cycle))
+    return run
+
+
 def main(argv=None):
     args = parse_args(argv)
     import jax
@@ -65,16 +81,8 @@ def main(argv=None):
             cycle = cibc.config.transfer_every
             for s in sorted({1, args.seeds}):
                 states = seeds.init_seeds(cibc, jax.random.split(jax.random.PRNGKey(1), s), obs_shape, a)
-                step = seeds.update_seeds(loop, cibc)
                 batches = batches_for(s)
-
-                @jax.jit
-                def run(states, batches, key):  # batches an argument: not a captured constant
-                    def body(st, kk):
-                        st, m = step(st, batches, jax.random.split(kk, s))
-                        return st, m["critic_loss"]
-                    return jax.lax.scan(body, states, jax.random.split(key, cycle))
-
+                run = jax.jit(update_cycle(loop, cibc, s, cycle))
                 sec, first, _ = timing.time_call(run, states, batches, jax.random.PRNGKey(2), repeats=args.repeats)
                 ms = 1e3 * sec / cycle
                 rows.append(dict(kind="update", loop=loop, conv=conv, dtype=dtype, seeds=s, batch=b,

@@ -85,16 +85,13 @@ def cost_rows(args) -> list[dict]:
     m, losses = base.parts(env.action_size)
 
     def critic(s, bb, kk, adversarial: bool):
-        if not adversarial:
-            return base.critic_step(s.base, bb, kk)
-        return base.critic_step(s.base, bb, kk, {"w_style": s.w_style}, agent.adversary(s))
+        return base.critic_step(s.base, bb, kk, {"w_style": s.w_style}, agent.adversary(s) if adversarial else None)
 
     parts = {
         "critic": lambda s, bb, kk: critic(s, bb, kk, False),
         "critic+adversarial": lambda s, bb, kk: critic(s, bb, kk, True),
         "actor+temperature": lambda s, bb, kk: sac.actor_update(m, losses, s.base, s.base.critic, features, kk),
         "transfer nets": lambda s, bb, kk: agent.transfer_step(s, images, kk, kk),
-        "update, plain (critic only)": lambda s, bb, kk: base.update_at(s.base, bb, kk, 0),
     }
     rows = {}
     for name, fn in parts.items():
@@ -116,8 +113,7 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
     import jax.numpy as jnp
     import numpy as np
 
-    from cibc_jax import envs, loop, replay, runner
-    from cibc_jax import seeds as seeds_lib
+    from cibc_jax import envs, loop, runner
     from cibc_jax.agent import make_agent
     from cibc_jax.schedule import make_schedule
 
@@ -166,9 +162,40 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
     if not breakdown:
         return rows
 
-    # ---- stage by stage, each a jitted scan of `reps` calls at the chunk's shapes --------------------
-    reps = 8
-    s = seeds
+    # ---- stage by stage, each a jitted scan of REPS calls at the chunk's shapes --------------------
+    stages = stage_functions(agent, env, layout, cfg, carry)
+    per_iteration_count = {"one update per seed": float(schedule.updates_per_iteration)}
+    for stage, (fn, init, operands) in stages.items():
+        sec, first, _ = timing.time_call(scanned(fn), init, *operands, repeats=3)
+        ms = 1e3 * sec / REPS
+        times = per_iteration_count.get(stage, 1)
+        rows.append(dict(kind="stage", config=name, stage=stage, ms_per_call=ms, calls_per_iteration=times,
+                         ms_per_iteration=ms * times, compile_plus_first_s=first))
+        print(f"[{name}]   {stage:34s} {ms:8.2f} ms x {times:5.3g} = {ms * times:8.1f} ms/iteration", flush=True)
+    del np
+    return rows
+
+
+REPS = 8  # calls per timed stage scan
+
+
+def scanned(fn):
+    """`fn(carry, *operands) -> carry` scanned REPS times, jitted: `(carry, *operands) -> carry`.
+    Operands are arguments, not captured constants (the replay buffer alone is gigabytes)."""
+    import jax
+    return jax.jit(lambda c, *ops: jax.lax.scan(lambda cc, _: (fn(cc, *ops), None), c, length=REPS)[0])
+
+
+def stage_functions(agent, env, layout, cfg, carry) -> dict:
+    """Each stage of one iteration alone, at the chunk's shapes: name -> (fn(carry, *operands),
+    initial carry, operands); time one with `scanned(fn)(initial, *operands)`."""
+    import jax
+    import jax.numpy as jnp
+
+    from cibc_jax import envs, loop, replay
+    from cibc_jax import seeds as seeds_lib
+
+    s, num_envs = layout.seeds, layout.num_envs
     obs = carry.env_state.obs.reshape((s, layout.envs_per_seed) + env.observation_shape)[:, :num_envs]
     keys = jax.random.split(jax.random.PRNGKey(3), s)
     act = seeds_lib.act_seeds(cfg.seed_loop, agent)
@@ -178,18 +205,12 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
     train_state = jax.tree.map(lambda x: x.reshape((s, layout.envs_per_seed) + x.shape[1:])[:, :num_envs].reshape(
         (s * num_envs,) + x.shape[1:]), carry.env_state)
 
-    def scan(fn):
-        """`fn(carry, *operands) -> carry` scanned `reps` times, jitted: `(carry, *operands) -> carry`.
-        Operands are arguments, not captured constants (the replay buffer alone is gigabytes)."""
-        return jax.jit(lambda c, *ops: jax.lax.scan(lambda cc, _: (fn(cc, *ops), None), c, length=reps)[0])
-
     def consume(x):  # a float that depends on every output, so nothing is optimised away
         return sum(jnp.sum(leaf.astype(jnp.float32)) for leaf in jax.tree.leaves(x))
 
     zeros_actions = lambda n: jnp.zeros((n, env.action_size))  # noqa: E731
     batch = jax.vmap(lambda b, q: loop.sample_batch(agent, b, q, cfg.batch_size))(carry.buffers, keys)
-    # name -> (fn(carry, *operands), initial carry, operands)
-    stages = {
+    return {
         # Inputs depend on the running sum, so XLA cannot hoist the work out of the scan.
         "act (policy, training envs)": (lambda acc, pol, o, k: acc + consume(act(
             pol, o + (acc > 1e30).astype(o.dtype), k)), jnp.zeros(()), (loop.policies(agent, carry.agents, s), obs, keys)),
@@ -201,20 +222,11 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
             b, jnp.zeros((s, num_envs, env.action_size)), jnp.zeros((s, num_envs)),
             o[..., -3:], jnp.zeros((s, num_envs), bool), jnp.zeros((s, num_envs), bool), o[..., -3:]),
             carry.buffers, (obs,)),
-        "sample": (lambda acc, buffers, k: acc + consume(jax.vmap(lambda b, q: replay.sample(b, q, cfg.batch_size))(
-            buffers, k + acc.astype(k.dtype))), jnp.zeros(()), (carry.buffers, keys)),
+        "sample": (lambda acc, buffers, k: acc + consume(jax.vmap(
+            lambda b, q: loop.sample_batch(agent, b, q, cfg.batch_size))(buffers, k + acc.astype(k.dtype))),
+            jnp.zeros(()), (carry.buffers, keys)),
         "one update per seed": (lambda st, bb, k: update_seeds(st, bb, k)[0], carry.agents, (batch, keys)),
     }
-    per_iteration_count = {"one update per seed": float(schedule.updates_per_iteration)}
-    for stage, (fn, init, operands) in stages.items():
-        sec, first, _ = timing.time_call(scan(fn), init, *operands, repeats=3)
-        ms = 1e3 * sec / reps
-        times = per_iteration_count.get(stage, 1)
-        rows.append(dict(kind="stage", config=name, stage=stage, ms_per_call=ms, calls_per_iteration=times,
-                         ms_per_iteration=ms * times, compile_plus_first_s=first))
-        print(f"[{name}]   {stage:34s} {ms:8.2f} ms x {times:3d} = {ms * times:8.1f} ms/iteration", flush=True)
-    del np
-    return rows
 
 
 def main(argv=None):

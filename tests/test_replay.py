@@ -32,6 +32,7 @@ def simulate(n_envs, capacity, steps, episode_len, terminate_at=None, seed=0):
     buf = replay.start_episodes(buf, jnp.asarray(np.stack(first)))
     log = [[] for _ in range(n_envs)]
     t_in_ep = np.zeros(n_envs, int)
+    episode = np.zeros(n_envs, int)
     for _ in range(steps):
         next_frames, resets, actions, rewards, terms, lasts = [], [], [], [], [], []
         for e in range(n_envs):
@@ -43,11 +44,13 @@ def simulate(n_envs, capacity, steps, episode_len, terminate_at=None, seed=0):
             ep = current[e]
             stack = lambda frames, t: np.concatenate([frames[max(t - j, 0)] for j in range(K - 1, -1, -1)], -1)
             t = len(ep) - 1
-            log[e].append(dict(obs=stack(ep, t), next_obs=stack(ep + [nf], t + 1), action=a, reward=r, terminal=term))
+            log[e].append(dict(obs=stack(ep, t), next_obs=stack(ep + [nf], t + 1), action=a, reward=r, terminal=term,
+                               episode=int(episode[e]), last=last))
             if last:
                 rf = _frame(counter); counter += 1
                 current[e] = [rf]
                 t_in_ep[e] = 0
+                episode[e] += 1
             else:
                 rf = np.zeros((H, W, 3), np.uint8)
                 current[e] = ep + [nf]
@@ -130,3 +133,44 @@ def test_memory_estimate_and_bad_capacity():
     assert exact == frames + 100_000 * per_transition + 2 * 4 + 4
     with pytest.raises(ValueError, match="smaller than the number of envs"):
         replay.init(2, 4, (H, W, 3), 1, K, 5)
+
+
+@pytest.mark.parametrize("n, terminate_at", [(3, None), (3, 0.2), (2, 0.1)])
+def test_n_step_windows_match_brute_force(n, terminate_at):
+    """Every n-step window the buffer calls valid, and only those, is a run of n transitions of one
+    episode (or fewer, ending in a termination) still in the buffer; its return, discount and
+    next observation are the hand-computed ones."""
+    steps, cap_per_env, gamma = 33, 14, 0.9
+    buf, log = simulate(n_envs=2, capacity=2 * cap_per_env, steps=steps, episode_len=6, terminate_at=terminate_at,
+                        seed=5)
+    one_step = np.asarray(replay.valid_mask(buf))
+    mask = np.asarray(replay.valid_mask(buf, n))
+    cap = buf.capacity_per_env
+    checked = 0
+    for e in range(2):
+        for slot in range(cap):
+            i = (steps - 1) - ((steps - 1 - slot) % cap)  # absolute index of the transition in the slot
+            window, ok = [], one_step[e, slot]
+            for j in range(n):
+                if i + j >= steps or log[e][i + j]["episode"] != log[e][i]["episode"]:
+                    ok = False
+                    break
+                window.append(log[e][i + j])
+                if window[-1]["terminal"]:
+                    break
+            assert mask[e, slot] == ok, (e, slot, i)
+            if not ok:
+                continue
+            got = replay.gather(buf, jnp.array([e]), jnp.array([slot]), n, gamma)
+            ret = sum(gamma ** j * tr["reward"] for j, tr in enumerate(window))
+            ended = window[-1]["terminal"]
+            np.testing.assert_allclose(float(got["reward"][0]), ret, rtol=1e-5)
+            assert float(got["terminal"][0]) == float(ended)
+            np.testing.assert_allclose(float(got["discount"][0]), 0.0 if ended else gamma ** len(window), rtol=1e-6)
+            np.testing.assert_array_equal(got["obs"][0], window[0]["obs"])
+            np.testing.assert_array_equal(got["next_obs"][0], window[-1]["next_obs"])
+            np.testing.assert_allclose(got["action"][0], window[0]["action"], rtol=1e-6)
+            checked += 1
+    assert checked > 5 and mask.sum() < one_step.sum()  # windows that cross a time limit are excluded
+    env, slot = replay.sample_indices(buf, jax.random.PRNGKey(0), 500, n)
+    assert mask[np.asarray(env), np.asarray(slot)].all()

@@ -165,14 +165,24 @@ class RandomAgent:
         return jax.tree.map(lambda _: 0, state)
 
 
-def test_a_second_agent_plugs_into_the_loop(tmp_path):
-    cfg = dataclasses.replace(TINY, seeds=1, frames=256, eval_every=256, ckpt_every=256, eval_episodes=1,
-                              init_steps=32)
-    result = runner.train(cfg, str(tmp_path / "random"), agent=RandomAgent(), progress=False, say=lambda _: None)
+def test_a_second_agent_plugs_into_the_loop_with_one_update_every_other_iteration(tmp_path):
+    # One env and 0.5 updates per agent step (DrQ-v2's rate): one update every other iteration.
+    cfg = dataclasses.replace(TINY, seeds=1, num_envs=1, frames=256, eval_every=256, ckpt_every=256, eval_episodes=1,
+                              init_steps=8, updates_per_step=0.5)
+    out = str(tmp_path / "random")
+    result = runner.train(cfg, out, agent=RandomAgent(), progress=False, say=lambda _: None)
     assert result.complete
     train_row = [r for r in result.rows if r["kind"] == "train"][-1]
     assert set(train_row) >= {"mean_reward", "train_return"}
     assert 0 < train_row["mean_reward"][0] <= 8  # cartpole rewards, 8 control steps per agent step
+    # 32 iterations of 8 frames; updates from iteration 7 on (8 agent steps in the buffer), on the odd
+    # iterations 7, 9, ..., 31: 13 updates, counted by the agent itself and by the row.
+    template = jax.eval_shape(lambda: loop.init_carry(RandomAgent(), envs.make(cfg.task, **cfg.env_kwargs()),
+                                                      runner._layout(cfg, runner.make_schedule(cfg),
+                                                                     envs.make(cfg.task, **cfg.env_kwargs())),
+                                                      cfg.replay_capacity, cfg.seed))
+    final, _ = rd.RunDir(out).restore(template, cfg)
+    assert int(final.agents["updates"][0]) == 13 and train_row["updates"] == 13
     with pytest.raises(TypeError, match="lacks"):
         runner.train(cfg, str(tmp_path / "bad"), agent=object(), progress=False)
     assert not os.path.exists(tmp_path / "bad")
