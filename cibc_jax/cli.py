@@ -17,6 +17,7 @@ import typing
 
 from cibc_jax import run_dir as rd
 from cibc_jax.config import AGENT_CONFIGS, CIBCConfig, ConfigError, TrainConfig, differences
+from cibc_jax.defaults import defaults_for
 
 _RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16")
 _CHOICE_FLAGS = ("agent", "cibc")
@@ -84,8 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m cibc_jax.train", argument_default=argparse.SUPPRESS,
         description="Train CIBC on a DeepMind Control task from pixels, entirely on the accelerator.",
-        epilog="Ctrl-C (or SIGTERM) stops after the chunk in flight and writes a checkpoint; a second one "
-               "stops at once. Continue a run with --resume DIR.")
+        epilog="A new run starts from its agent's reference settings for its task (cibc_jax/defaults.py: for "
+               "sac, CURL's 2e-4 learning rates on cheetah_run); flags given win, and config.json records the "
+               "values used. Ctrl-C (or SIGTERM) stops after the chunk in flight and writes a checkpoint; a "
+               "second one stops at once. Continue a run with --resume DIR.")
     run = p.add_argument_group("run")
     run.add_argument("--out", help="run directory (default: runs/TASK)")
     run.add_argument("--resume", metavar="DIR", help="continue the run in DIR (its config.json is the config)")
@@ -123,9 +126,8 @@ def config_from_flags(given: dict, base: TrainConfig | None = None) -> TrainConf
     for name in _RUN_FLAGS:
         given.pop(name, None)
     agent = given.pop("agent", base.agent_name if base else "sac")
-    if base is None:
-        base = TrainConfig(**{k: v for k, v in given.items() if k == "task"},
-                           agent=AGENT_CONFIGS[agent](), cibc=CIBCConfig() if default_cibc(agent) else None)
+    if base is None:  # a new run starts from the reference settings of its agent and task
+        base = defaults_for(agent, given.get("task", TrainConfig.task), default_cibc(agent))
     elif agent != base.agent_name:
         base = dataclasses.replace(base, agent=AGENT_CONFIGS[agent]())
     use_cibc = given.pop("cibc", base.cibc is not None if agent == base.agent_name else default_cibc(agent))

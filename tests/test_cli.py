@@ -38,6 +38,17 @@ def test_flags_build_the_config():
     assert base.cibc is None and base.agent == SACConfig()
 
 
+def test_new_runs_start_from_the_per_task_reference_settings():
+    parse = lambda argv: cli.config_from_flags(vars(cli.build_parser().parse_args(argv)))  # noqa: E731
+    cheetah = parse(["--task", "cheetah_run"])
+    assert cheetah.agent.critic_lr == cheetah.agent.actor_lr == 2e-4  # CURL's table: 2e-4 for cheetah
+    assert cheetah.to_dict()["agent"]["critic_lr"] == 2e-4  # what config.json records
+    given = parse(["--task", "cheetah_run", "--critic-lr", "5e-4"])
+    assert given.agent.critic_lr == 5e-4 and given.agent.actor_lr == 2e-4  # a flag given wins
+    walker = parse(["--task", "walker_walk"])
+    assert walker.agent.critic_lr == walker.agent.actor_lr == 1e-3
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--size", "14"], "height must be >= 15"),
     (["--action-repeat", "-1"], "action_repeat must be >= 0"),
