@@ -118,6 +118,8 @@ class CIBCConfig:
     transfer_every: int = _f(100, "T_s, updates between transfer-net steps (the paper found 100 works)")
     encoder_adv_every: int = _f(100, "T_e, updates between the encoder's adversarial steps (our default: with "
                                      "the transfer step)")
+    adversary_lr: float = _f(1e-3, "lambda_f, the Adam step of the encoder's (and W_s's) adversarial step, "
+                                   "its own optimiser (the base encoder's 1e-3)")
     adv_style_weight: float = _f(0.1, "lambda_1, weight of the encoder's style adversarial loss (SagNet)")
     adv_content_weight: float = _f(0.1, "lambda_2, weight of the encoder's content adversarial loss")
     style_alpha: float | Literal["uniform"] = _f("uniform", "SR's mixing weight alpha: SagNet samples U(0, 1) "
@@ -127,7 +129,7 @@ class CIBCConfig:
     def __post_init__(self):
         _at_least(self, 1, "transfer_channels", "transfer_layers", "transfer_every", "encoder_adv_every")
         _at_least(self, 0, "adv_style_weight", "adv_content_weight")
-        _positive(self, "style_lr", "content_lr", "norm_eps")
+        _positive(self, "style_lr", "content_lr", "adversary_lr", "norm_eps")
         if not (self.style or self.content):
             raise ConfigError("CIBC needs the style or the content branch (or both); for the base agent "
                               "alone use --no-cibc")

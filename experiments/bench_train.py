@@ -84,12 +84,9 @@ def cost_rows(args) -> list[dict]:
     base = agent.base
     m, losses = base.parts(env.action_size)
 
-    def critic(s, bb, kk, adversarial: bool):
-        return base.critic_step(s.base, bb, kk, {"w_style": s.w_style}, agent.adversary(s) if adversarial else None)
-
     parts = {
-        "critic": lambda s, bb, kk: critic(s, bb, kk, False),
-        "critic+adversarial": lambda s, bb, kk: critic(s, bb, kk, True),
+        "critic": lambda s, bb, kk: base.critic_step(s.base, bb, kk),
+        "encoder adversarial step": lambda s, bb, kk: agent.adversarial_step(s, images, kk),
         "actor+temperature": lambda s, bb, kk: sac.actor_update(m, losses, s.base, s.base.critic, features, kk),
         "transfer nets": lambda s, bb, kk: agent.transfer_step(s, images, kk, kk),
     }
@@ -98,8 +95,7 @@ def cost_rows(args) -> list[dict]:
         rows[name] = timing.cost(fn, state, batch, key)
         print(f"cost {name:30s} {rows[name]['flops'] / 1e9:9.1f} GFLOP {rows[name]['bytes'] / 1e9:8.2f} GB", flush=True)
     a, c = cfg.agent, cfg.cibc
-    amortised = {m: rows["critic"][m] * (1 - 1 / c.encoder_adv_every)
-                 + rows["critic+adversarial"][m] / c.encoder_adv_every
+    amortised = {m: rows["critic"][m] + rows["encoder adversarial step"][m] / c.encoder_adv_every
                  + rows["actor+temperature"][m] / a.actor_update_every
                  + rows["transfer nets"][m] / c.transfer_every for m in ("flops", "bytes")}
     print(f"cost {'amortised update':30s} {amortised['flops'] / 1e9:9.1f} GFLOP {amortised['bytes'] / 1e9:8.2f} GB "

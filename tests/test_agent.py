@@ -53,6 +53,7 @@ def _sac_parts(s):
 def test_init_structure_and_bad_input(state):
     base = state.base
     assert set(base.critic) == {"encoder", "q"} and state.w_style.shape == (50, 50)
+    assert set(state.adversary_opt_state[0].mu) == {"encoder", "w_style"}
     assert set(state.content) == {"net", "w"} and set(state.style) == {"net"}
     chex.assert_trees_all_close(base.critic_target["encoder"], base.critic["encoder"])
     assert float(jnp.exp(base.log_alpha)) == pytest.approx(0.1)
@@ -104,21 +105,51 @@ def test_content_step_decreases_content_infonce(state, batch):
     assert float(after) < float(before)
 
 
-def test_encoder_adversarial_step_decreases_l_total_and_adds_to_critic_gradient(state, batch):
-    key = jax.random.PRNGKey(7)
-    k_critic, k_adv = jax.random.split(key)
-    loss = CIBC.adversary(state)
+def test_the_encoder_adversarial_step_decreases_l_total(state, batch):
+    key, images = jax.random.PRNGKey(7), to_unit(batch["obs"])
     params = {"encoder": state.base.critic["encoder"], "w_style": state.w_style}
 
     def l_total(p):
-        return loss(p["encoder"], {"w_style": p["w_style"]}, batch["obs"], k_adv)[0]
+        return CIBC.adversarial_loss(state, p, images, key)[0]
 
     grads = jax.grad(l_total)(params)
-    opt = optax.adam(1e-3)
-    updates, _ = opt.update(grads, opt.init(params), params)
-    assert float(l_total(optax.apply_updates(params, updates))) < float(l_total(params))
     assert float(jnp.abs(grads["encoder"]["conv0"]["kernel"]).sum()) > 0
     assert float(jnp.abs(grads["w_style"]).sum()) > 0
+    stepped, metrics = jax.jit(CIBC.adversarial_step)(state, images, key)
+    after = {"encoder": stepped.base.critic["encoder"], "w_style": stepped.w_style}
+    assert float(l_total(after)) < float(l_total(params))
+    assert float(metrics["adv_total"]) == pytest.approx(float(l_total(params)), rel=1e-5)
+    # By hand: L_total = lambda_1 L_adv_s + lambda_2 L_adv_c (eq. 15).
+    c = CIBC.config
+    assert float(metrics["adv_total"]) == pytest.approx(
+        c.adv_style_weight * float(metrics["adv_style"]) + c.adv_content_weight * float(metrics["adv_content"]),
+        rel=1e-5)
+    chex.assert_trees_all_equal(stepped.base.critic["q"], state.base.critic["q"])  # only G_f and W_s move
+
+
+@pytest.mark.slow
+def test_parameters_move_only_in_the_steps_of_their_own_loss(batch):
+    """W_s and G_f's adversarial share have their own optimiser step: between adversarial updates
+    W_s stays bit for bit, and CIBC's update is exactly the base's update."""
+    cibc = make_cibc(transfer_every=3, encoder_adv_every=3)
+    step = jax.jit(cibc.update)
+    base_step = jax.jit(cibc.base.update)
+    s = cibc.init(jax.random.PRNGKey(2), OBS, A)
+    history = [s]
+    for i in range(5):
+        s, _ = step(s, make_batch(i), jax.random.PRNGKey(20 + i))
+        history.append(s)
+    w = [np.asarray(h.w_style) for h in history]
+    content_w = [np.asarray(h.content["w"]) for h in history]
+    np.testing.assert_array_equal(w[0], w[1]); np.testing.assert_array_equal(w[1], w[2])  # noqa: E702
+    assert not np.array_equal(w[2], w[3])                                                    # update 3: adversarial
+    np.testing.assert_array_equal(w[3], w[4]); np.testing.assert_array_equal(w[4], w[5])  # noqa: E702
+    np.testing.assert_array_equal(content_w[3], content_w[4])
+    for i in (0, 1, 3, 4):  # the non-adversarial updates (1, 2, 4, 5): the base's update alone
+        k_base = jax.random.split(jax.random.PRNGKey(20 + i), 5)[0]
+        alone, _ = base_step(history[i].base, make_batch(i), k_base)
+        chex.assert_trees_all_equal(alone.critic, history[i + 1].base.critic)
+        chex.assert_trees_all_equal(alone.critic_opt_state, history[i + 1].base.critic_opt_state)
 
 
 def test_fifty_critic_steps_decrease_the_critic_loss(state, batch):
@@ -133,7 +164,7 @@ def test_fifty_critic_steps_decrease_the_critic_loss(state, batch):
     @jax.jit
     def fifty(s):
         def body(s, _):
-            critic, opt_state, _, _, _ = sac.critic_step(s, batch, key)
+            critic, opt_state, _, _ = sac.critic_step(s, batch, key)
             return s.replace(critic=critic, critic_opt_state=opt_state), None
         return jax.lax.scan(body, s, length=50)[0]
 
@@ -176,8 +207,13 @@ def test_the_actor_step_reuses_the_critic_steps_features(batch):
 
 
 @pytest.mark.slow
-def test_update_many_equals_updates_one_by_one(batch):
-    cibc = make_cibc(transfer_every=3, encoder_adv_every=3)
+@pytest.mark.parametrize("every, tolerance", [(5, 1e-5), (3, 2e-4)])
+def test_update_many_equals_updates_one_by_one(batch, every, tolerance):
+    """Blocks with a static actor/target schedule compute what one-by-one updates compute. With
+    CIBC's steps due inside (every=3), equal up to rounding that the adversarial optimiser's first
+    Adam step, g / (|g| + 1e-8), magnifies: a third of G_f's fc gradients there are below 1e-8, so
+    noise of 1e-9 in them moves those weights by a few percent of one 1e-3 step (measured: 5e-5)."""
+    cibc = make_cibc(transfer_every=every, encoder_adv_every=every)
     s0 = cibc.init(jax.random.PRNGKey(2), OBS, A)
     batches = jax.tree.map(lambda x: jnp.stack([x, x[::-1], x, x[::-1]]), batch)
     keys = jax.random.split(jax.random.PRNGKey(5), 4)
@@ -185,10 +221,10 @@ def test_update_many_equals_updates_one_by_one(batch):
     one = s0
     for i in range(4):
         one, m = jax.jit(cibc.update)(one, jax.tree.map(lambda x: x[i], batches), keys[i])
-        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], metrics), m, rtol=1e-5, atol=1e-6)
-    chex.assert_trees_all_close(many, one, rtol=1e-5, atol=1e-6)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], metrics), m, rtol=tolerance, atol=tolerance / 10)
+    chex.assert_trees_all_close(many, one, rtol=tolerance, atol=tolerance)
     assert metrics["counts"]["actor_loss"].tolist() == [0, 1, 0, 1]
-    assert metrics["counts"]["style_infonce"].tolist() == [0, 0, 1, 0]
+    assert metrics["counts"]["style_infonce"].tolist() == ([0, 0, 1, 0] if every == 3 else [0, 0, 0, 0])
     # Inside blocks of two the actor/target parts are static: fewer conds than one update each.
     conds_many = str(jax.make_jaxpr(cibc.update_many)(s0, batches, keys)).count("cond[")
     conds_one = str(jax.make_jaxpr(cibc.update)(s0, batch, keys[0])).count("cond[")

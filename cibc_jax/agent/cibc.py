@@ -1,18 +1,16 @@
 """CIBC as a wrapper over a base agent: the style and content transfer networks, their InfoNCE
 updates and the encoder's adversarial term, added to any agent that exposes its encoder.
 
-`CIBC(base, config)` follows the `Agent` protocol. What it needs of `base` (SAC does it):
-`features(encoder_params, images)` (G_f), `encoder_params(state)`, `encoder_view(obs, key)`
-(the images G_f trains on), `feature_dim`, `compute_dtype`, `update_block`, and
-`update_with_encoder_term(state, batch, keys, position, extra_params, extra_loss)`, which runs one
-base update whose encoder objective also holds `extra_loss` and steps `extra_params` with the
-encoder's optimiser.
+`CIBC(base, config)` follows the `Agent` protocol. What it needs of `base` (SAC, DrQ-v2 and
+CURL do it): `features(encoder_params, images)` (G_f), `encoder_params(state)`,
+`with_encoder_params(state, params)`, `encoder_view(obs, key)` (the images G_f trains on),
+`feature_dim`, `compute_dtype`, `update_block` and `update_at(state, batch, key, position)`.
 
-Every `encoder_adv_every` updates the encoder's objective gains L_total (eqs. 13-15) and W_s
-trains with it, in the base's critic optimiser (as the single agent this wrapper was split from
-did); every `transfer_every` updates, after the base update, G_fs takes a gradient
-*ascent* step on the style InfoNCE (eq. 9) and G_fc (with W_c) a descent step on the content
-InfoNCE (eq. 12), against the encoder as it now is.
+Every update runs the base's update. Every `encoder_adv_every` updates G_f and W_s take their
+own optimiser step on L_total (eqs. 13-15), and every `transfer_every` updates G_fs takes a
+gradient *ascent* step on the style InfoNCE (eq. 9) and G_fc (with W_c) a descent step on the
+content InfoNCE (eq. 12). Each set of parameters moves only in the steps of its own loss: no
+optimiser's momentum carries an adversarial step into the updates between.
 """
 from __future__ import annotations
 
@@ -28,7 +26,7 @@ from flax import struct
 from cibc_jax.agent.cibc_losses import make_cibc_losses
 from cibc_jax.agent.contrastive import content_randomize, info_nce_loss, style_randomize
 from cibc_jax.agent.protocol import blocked_updates
-from cibc_jax.agent.sac import SAC, init_keys, update_keys, when
+from cibc_jax.agent.sac import SAC
 from cibc_jax.agent.sac_losses import to_unit
 from cibc_jax.config import CIBCConfig
 from cibc_jax.networks import TransferNet
@@ -42,7 +40,8 @@ class CIBCState(struct.PyTreeNode):
     W_c (`w`). A disabled branch is None: no parameters, no compute. `step` counts updates and
     stays unbatched when seeds run together."""
     base: Any
-    w_style: jax.Array | None   # its optimiser state is in the base's critic optimiser state
+    w_style: jax.Array | None
+    adversary_opt_state: Any    # the adversarial step's Adam over {"encoder": G_f, "w_style": W_s}
     style: Params | None
     style_opt_state: Any
     content: Params | None
@@ -53,6 +52,7 @@ class CIBCState(struct.PyTreeNode):
 @dataclasses.dataclass(frozen=True)
 class CIBCParts:
     transfer: TransferNet
+    adversary_opt: optax.GradientTransformation
     style_opt: optax.GradientTransformation
     content_opt: optax.GradientTransformation
     losses: Any
@@ -62,7 +62,7 @@ class CIBCParts:
 def cibc_parts(config: CIBCConfig, base) -> CIBCParts:
     """The transfer-net module, CIBC's optimisers and losses for a config over `base`, built once."""
     transfer = TransferNet(config.transfer_channels, config.transfer_layers, base.compute_dtype)
-    return CIBCParts(transfer=transfer,
+    return CIBCParts(transfer=transfer, adversary_opt=optax.adam(config.adversary_lr),
                      style_opt=optax.adam(config.style_lr), content_opt=optax.adam(config.content_lr),
                      losses=make_cibc_losses(config, transfer, base.features))
 
@@ -104,19 +104,18 @@ class CIBC:
 
     # ---------------------------------------------------------------- the Agent protocol
     def init(self, key, obs_shape, action_size) -> CIBCState:
-        base = self.base.init(key, obs_shape, action_size)
+        k_base, k_w_style, k_style, k_content, k_w_content = jax.random.split(key, 5)
+        base = self.base.init(k_base, obs_shape, action_size)
         p, c = self.parts, self.config
-        keys = init_keys(key)
         image = jnp.zeros((1,) + tuple(obs_shape), jnp.float32)
         dim = self.base.feature_dim
-        w_style = _bilinear(keys[2], dim) if c.style else None
-        style = {"net": p.transfer.init(keys[4], image)["params"]} if c.style else None
-        content = ({"net": p.transfer.init(keys[5], image)["params"], "w": _bilinear(keys[6], dim)}
+        w_style = _bilinear(k_w_style, dim) if c.style else None
+        style = {"net": p.transfer.init(k_style, image)["params"]} if c.style else None
+        content = ({"net": p.transfer.init(k_content, image)["params"], "w": _bilinear(k_w_content, dim)}
                    if c.content else None)
-        if c.style:  # W_s trains in the base's critic optimiser
-            m, _ = self.base.parts(int(action_size))
-            base = base.replace(critic_opt_state=m.critic_opt.init({**base.critic, "w_style": w_style}))
-        return CIBCState(base=base, w_style=w_style, style=style, style_opt_state=p.style_opt.init(style) if c.style else None,
+        adversarial = self._adversarial_params(base, w_style)
+        return CIBCState(base=base, w_style=w_style, adversary_opt_state=p.adversary_opt.init(adversarial),
+                         style=style, style_opt_state=p.style_opt.init(style) if c.style else None,
                          content=content, content_opt_state=p.content_opt.init(content) if c.content else None,
                          step=jnp.zeros((), jnp.int32))
 
@@ -142,56 +141,65 @@ class CIBC:
 
     # ---------------------------------------------------------------- one update
     def update_at(self, state: CIBCState, batch: dict, key, position):
-        c, p = self.config, self.parts
+        c = self.config
         step = state.step + 1
-        keys = update_keys(key)
+        k_base, k_view, k_adversary, k_style, k_content = jax.random.split(key, 5)
         names = self.metric_names()
-        # The images G_f trains on in this update (for SAC with `augment=shift`, the critic's shifted obs).
-        images = to_unit(self.base.encoder_view(batch["obs"], jax.random.split(keys["augment"])[0]))
+        base, metrics = self.base.update_at(state.base, batch, k_base, position)
+        s = state.replace(base=base, step=step)
+        # The images G_f trains on (the base's view of the replay observations: its crop or shift).
+        images = to_unit(self.base.encoder_view(batch["obs"], k_view))
 
-        def base_part(s, with_adversary: bool):
-            extra = {"w_style": s.w_style} if c.style else {}
-            base, metrics, stepped = self.base.update_with_encoder_term(
-                s.base, batch, keys, position, extra, self.adversary(state) if with_adversary else None)
-            metrics = {**{k: jnp.zeros(()) for k in names["adversarial"]}, **metrics}
-            return s.replace(base=base, step=step, w_style=stepped.get("w_style")), metrics
+        def adversary_part(s, run_it: bool):
+            if not run_it:
+                return s, {k: jnp.zeros(()) for k in names["adversarial"]}
+            return self.adversarial_step(s, images, k_adversary)
 
         def transfer_part(s, run_it: bool):
             if not run_it:
                 return s, {k: jnp.zeros(()) for k in names["transfer"]}
-            return self.transfer_step(s, images, keys["style"], keys["content"])
+            return self.transfer_step(s, images, k_style, k_content)
 
-        def path(with_adversary: bool, with_transfer: bool):
-            s, metrics = base_part(state, with_adversary)
-            s, transfer_metrics = transfer_part(s, with_transfer)
-            return s, {**metrics, **transfer_metrics}
+        def both(s, run_it: bool):
+            s, adversarial = adversary_part(s, run_it)
+            s, transfer = transfer_part(s, run_it)
+            return s, {**adversarial, **transfer}
 
         if c.encoder_adv_every == c.transfer_every:
-            # One cond per update: the adversarial term and the transfer step fall on the same steps.
-            new, metrics = jax.lax.cond(_due(step, c.transfer_every), lambda _: path(True, True),
-                                        lambda _: path(False, False), None)
+            # One cond per update: the adversarial and transfer steps fall on the same updates.
+            s, cibc_metrics = jax.lax.cond(_due(step, c.transfer_every), lambda x: both(x, True),
+                                           lambda x: both(x, False), s)
         else:
-            new, metrics = jax.lax.cond(_due(step, c.encoder_adv_every), lambda _: path(True, False),
-                                        lambda _: path(False, False), None)
-            new, transfer_metrics = jax.lax.cond(_due(step, c.transfer_every), lambda s: transfer_part(s, True),
-                                                 lambda s: transfer_part(s, False), new)
-            metrics = {**metrics, **transfer_metrics}
+            s, adversarial = jax.lax.cond(_due(step, c.encoder_adv_every), lambda x: adversary_part(x, True),
+                                          lambda x: adversary_part(x, False), s)
+            s, transfer = jax.lax.cond(_due(step, c.transfer_every), lambda x: transfer_part(x, True),
+                                       lambda x: transfer_part(x, False), s)
+            cibc_metrics = {**adversarial, **transfer}
         adversarial_ran = _due(step, c.encoder_adv_every).astype(jnp.float32)
         transfer_ran = _due(step, c.transfer_every).astype(jnp.float32)
-        metrics["counts"] = {**metrics["counts"], **{k: adversarial_ran for k in names["adversarial"]},
-                             **{k: transfer_ran for k in names["transfer"]}}
-        return new, metrics
+        counts = {**metrics["counts"], **{k: adversarial_ran for k in names["adversarial"]},
+                  **{k: transfer_ran for k in names["transfer"]}}
+        return s, {**metrics, **cibc_metrics, "counts": counts}
 
+    def _adversarial_params(self, base_state, w_style) -> dict:
+        """What the adversarial step trains: G_f, and W_s with the style branch."""
+        params = {"encoder": self.base.encoder_params(base_state)}
+        return {**params, "w_style": w_style} if self.config.style else params
 
-    def adversary(self, state: CIBCState):
-        """L_total (eqs. 13-15) as the base's encoder term: `(encoder_params, {"w_style": W_s}, obs, key)
-        -> (loss, metrics)`, with `state`'s transfer nets held fixed."""
-        p = self.parts
+    def adversarial_loss(self, state: CIBCState, params: dict, images, key):
+        """L_total (eqs. 13-15) of G_f and W_s (`params`), with `state`'s transfer nets held fixed."""
+        return self.parts.losses.adversarial_loss(params["encoder"], params.get("w_style"), state.style,
+                                                  state.content, images, key)
 
-        def loss(encoder_params, extra, obs, key):
-            return p.losses.adversarial_loss(encoder_params, extra.get("w_style"), state.style, state.content,
-                                             to_unit(obs), key)
-        return loss
+    def adversarial_step(self, s: CIBCState, images, key):
+        """The encoder's adversarial step: G_f and W_s descend L_total with their own optimiser,
+        (state, {"adv_total", "adv_style", "adv_content"})."""
+        params = self._adversarial_params(s.base, s.w_style)
+        grads, metrics = jax.grad(lambda q: self.adversarial_loss(s, q, images, key), has_aux=True)(params)
+        updates, opt_state = self.parts.adversary_opt.update(grads, s.adversary_opt_state, params)
+        params = optax.apply_updates(params, updates)
+        return s.replace(base=self.base.with_encoder_params(s.base, params["encoder"]),
+                         w_style=params.get("w_style"), adversary_opt_state=opt_state), metrics
 
     def transfer_step(self, s: CIBCState, images, style_key, content_key):
         """One step of each transfer net (eqs. 9 and 12) against the encoder as it is in `s`:

@@ -98,15 +98,9 @@ def when(due, run: Callable, skip: Callable, operand=None):
 
 
 def update_keys(key: jax.Array) -> dict:
-    """One update's keys. The split is into five so that CIBC on SAC (`agent.cibc`, which takes
-    the last two for its transfer steps) draws exactly what the single fused agent drew."""
-    k_aug, k_critic, k_actor, k_style, k_content = jax.random.split(key, 5)
-    return dict(augment=k_aug, critic=k_critic, actor=k_actor, style=k_style, content=k_content)
-
-
-def init_keys(key: jax.Array) -> jax.Array:
-    """Init keys: SAC takes 0 (encoder), 1 (Q heads) and 3 (actor); CIBC 2, 4, 5 and 6."""
-    return jax.random.split(key, 7)
+    """One update's keys, by use."""
+    k_aug, k_critic, k_actor = jax.random.split(key, 3)
+    return dict(augment=k_aug, critic=k_critic, actor=k_actor)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,13 +137,13 @@ class SAC:
         if action_size < 1:
             raise ValueError(f"action_size must be >= 1, got {action_size}")
         m, _ = self.parts(int(action_size))
-        keys = init_keys(key)
+        k_encoder, k_q, k_actor = jax.random.split(key, 3)
         image = jnp.zeros((1,) + tuple(obs_shape), jnp.float32)
         features = jnp.zeros((1, self.config.feature_dim))
         action = jnp.zeros((1, action_size))
-        critic = {"encoder": m.encoder.init(keys[0], image)["params"],
-                  "q": m.critic.init(keys[1], features, action)["params"]}
-        actor = m.actor.init(keys[3], features)["params"]
+        critic = {"encoder": m.encoder.init(k_encoder, image)["params"],
+                  "q": m.critic.init(k_q, features, action)["params"]}
+        actor = m.actor.init(k_actor, features)["params"]
         log_alpha = jnp.log(jnp.asarray(self.config.init_temperature, jnp.float32))
         return SACState(critic=critic, critic_target=jax.tree.map(jnp.copy, critic), actor=actor,
                         log_alpha=log_alpha, critic_opt_state=m.critic_opt.init(critic),
@@ -186,6 +180,9 @@ class SAC:
     def encoder_params(self, state: SACState):
         return state.critic["encoder"]
 
+    def with_encoder_params(self, state: SACState, params) -> SACState:
+        return state.replace(critic={**state.critic, "encoder": params})
+
     def encoder_view(self, obs, key):
         """The images the encoder trains on for replay observations `obs` (the update's augmentation)."""
         return augment_images(self.config, obs, key)
@@ -193,17 +190,10 @@ class SAC:
     # ---------------------------------------------------------------- one update
     def update_at(self, state: SACState, batch: dict, key, position: int | None):
         """One update; `position` is its place in a static block (`blocked_updates`) or None."""
-        new, metrics, _ = self.update_with_encoder_term(state, batch, update_keys(key), position, None, None)
-        return new, metrics
-
-    def update_with_encoder_term(self, state: SACState, batch: dict, keys: dict, position, extra_params, extra_loss):
-        """One update (its keys from `update_keys`) whose critic objective also holds
-        `extra_loss(encoder_params, extra_params, obs, key) -> (loss, metrics)` (None: none).
-        `extra_params` (a dict) train with G_f in the critic's optimiser, whose state must hold them.
-        Returns (state, metrics, extra_params after the step)."""
         config = self.config
         m, losses = self.parts(state.action_size)
         step = state.step + 1
+        keys = update_keys(key)
         batch = augment_batch(config, batch, keys["augment"])
         if position is None:
             actor_due, target_due = _due(step, config.actor_update_every), _due(step, config.target_update_every)
@@ -211,8 +201,7 @@ class SAC:
             actor_due = (position + 1) % config.actor_update_every == 0
             target_due = (position + 1) % config.target_update_every == 0
 
-        critic, critic_opt_state, aux, features, extra_stepped = self.critic_step(
-            state, batch, keys["critic"], extra_params, extra_loss)
+        critic, critic_opt_state, aux, features = self.critic_step(state, batch, keys["critic"])
 
         def actor_run(_):
             return actor_update(m, losses, state, critic, features, keys["actor"])
@@ -235,31 +224,17 @@ class SAC:
         actor_ran = jnp.asarray(actor_due, jnp.float32)
         metrics = {**aux, **actor_metrics, "alpha": jnp.exp(log_alpha),
                    "counts": {k: actor_ran for k in ACTOR_METRICS}}
-        return new, metrics, extra_stepped
+        return new, metrics
 
-    def critic_step(self, state: SACState, batch: dict, key, extra_params=None, extra_loss=None):
-        """One critic optimiser step (SAC eq. 5; trains G_f), with `extra_loss` added to its objective
-        (see `update_with_encoder_term`): (critic, optimiser state, metrics, stop-gradient features of
-        `obs` for the actor step, extra_params after the step)."""
+    def critic_step(self, state: SACState, batch: dict, key):
+        """One critic optimiser step (SAC eq. 5; trains G_f): (critic, optimiser state, metrics,
+        stop-gradient features of `obs` for the actor step)."""
         m, losses = self.parts(state.action_size)
-        k_critic, k_extra = jax.random.split(key)
-
-        def objective(params):
-            loss, aux = losses.critic_loss(params, state.critic_target, state.actor, state.log_alpha, batch, k_critic)
-            if extra_loss is not None:
-                extra = {name: params[name] for name in extra_params}
-                more, more_metrics = extra_loss(params["encoder"], extra, batch["obs"], k_extra)
-                loss, aux = loss + more, {**aux, **more_metrics}
-            return loss, aux
-
-        params = {**state.critic, **(extra_params or {})}
-        grads, aux = jax.grad(objective, has_aux=True)(params)
+        grads, aux = jax.grad(lambda p: losses.critic_loss(p, state.critic_target, state.actor, state.log_alpha,
+                                                           batch, key), has_aux=True)(state.critic)
         features = aux.pop("features")
-        # Extra parameters train with G_f, in the critic's optimiser (its state holds them too).
-        updates, critic_opt_state = m.critic_opt.update(grads, state.critic_opt_state, params)
-        stepped = optax.apply_updates(params, updates)
-        extra_stepped = {name: stepped.pop(name) for name in (extra_params or {})}
-        return stepped, critic_opt_state, aux, features, extra_stepped
+        updates, critic_opt_state = m.critic_opt.update(grads, state.critic_opt_state, state.critic)
+        return optax.apply_updates(state.critic, updates), critic_opt_state, aux, features
 
 
 ACTOR_METRICS = ("actor_loss", "entropy", "alpha_loss")
