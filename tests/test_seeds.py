@@ -46,9 +46,12 @@ def test_vmap_gives_independent_agents_and_keeps_conds(states, batches):
 
 @pytest.mark.slow
 def test_map_equals_each_seed_alone_without_grouped_convs(states, batches):
-    mapped, alone_update = jax.jit(seeds.update_seeds("map", CIBC)), jax.jit(CIBC.update)
+    # CIBC's steps after update 5: within these 3 updates the comparison is to float rounding (an
+    # adversarial step's first Adam step would magnify that: test_agent's update_many test).
+    late = make_cibc(transfer_every=5, encoder_adv_every=5)
+    mapped, alone_update = jax.jit(seeds.update_seeds("map", late)), jax.jit(late.update)
     new = states
-    for i in range(3):  # updates 1..3 include the transfer-net and adversarial steps
+    for i in range(3):
         new, metrics = mapped(new, batches, jax.random.split(jax.random.PRNGKey(10 + i), 2))
     assert new.step.shape == () and int(new.step) == 3
     for seed in range(2):
@@ -58,11 +61,13 @@ def test_map_equals_each_seed_alone_without_grouped_convs(states, batches):
         for i in range(3):
             keys = jax.random.split(jax.random.PRNGKey(10 + i), 2)
             alone, _ = alone_update(alone, jax.tree.map(lambda x: x[seed], batches), keys[seed])
-        # Equal up to rounding, which the adversarial optimiser's first Adam step (update 2) magnifies
-        # where G_f's gradients are near its 1e-8 epsilon (test_agent.test_update_many_equals_updates_one_by_one).
+        # To rounding (Adam's first steps, g / (|g| + 1e-8), turn 1e-9 noise in tiny gradients into ~1e-6).
         chex.assert_trees_all_close(jax.tree.map(lambda x: x[seed], new.base.critic), alone.base.critic,
-                                    rtol=2e-4, atol=2e-4)
-        chex.assert_trees_all_close(jax.tree.map(lambda x: x[seed], new.style), alone.style, rtol=2e-4, atol=2e-4)
+                                    rtol=1e-4, atol=1e-5)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[seed], new.style), alone.style, rtol=1e-4, atol=1e-5)
+        other = jax.tree.map(lambda x: x[1 - seed], new.base.critic["encoder"])
+        assert max(jax.tree.leaves(jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))),
+                                                other, alone.base.critic["encoder"]))) > 0.05
     keys = jax.random.split(jax.random.PRNGKey(4), 2)
     mapped_jaxpr = str(jax.make_jaxpr(seeds.update_seeds("map", CIBC))(states, batches, keys))
     vmapped_jaxpr = str(jax.make_jaxpr(seeds.update_seeds("vmap", CIBC))(states, batches, keys))

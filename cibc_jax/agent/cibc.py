@@ -6,10 +6,11 @@ CURL do it): `features(encoder_params, images)` (G_f), `encoder_params(state)`,
 `with_encoder_params(state, params)`, `encoder_view(obs, key)` (the images G_f trains on),
 `feature_dim`, `compute_dtype`, `update_block` and `update_at(state, batch, key, position)`.
 
-Every update runs the base's update. Every `encoder_adv_every` updates G_f and W_s take their
-own optimiser step on L_total (eqs. 13-15), and every `transfer_every` updates G_fs takes a
-gradient *ascent* step on the style InfoNCE (eq. 9) and G_fc (with W_c) a descent step on the
-content InfoNCE (eq. 12). Each set of parameters moves only in the steps of its own loss: no
+One update follows Algorithm 1's order: every `transfer_every` updates G_fs takes a gradient
+*ascent* step on the style InfoNCE (eq. 9) and G_fc (with W_c) a descent step on the content
+InfoNCE (eq. 12); then, every `encoder_adv_every` updates, G_f and W_s take their own optimiser
+step on L_total (eqs. 13-15) against the transfer nets as they now are; then the base's update
+(critic, actor, targets). Each set of parameters moves only in the steps of its own loss: no
 optimiser's momentum carries an adversarial step into the updates between.
 """
 from __future__ import annotations
@@ -145,36 +146,37 @@ class CIBC:
         step = state.step + 1
         k_base, k_view, k_adversary, k_style, k_content = jax.random.split(key, 5)
         names = self.metric_names()
-        base, metrics = self.base.update_at(state.base, batch, k_base, position)
-        s = state.replace(base=base, step=step)
         # The images G_f trains on (the base's view of the replay observations: its crop or shift).
         images = to_unit(self.base.encoder_view(batch["obs"], k_view))
-
-        def adversary_part(s, run_it: bool):
-            if not run_it:
-                return s, {k: jnp.zeros(()) for k in names["adversarial"]}
-            return self.adversarial_step(s, images, k_adversary)
 
         def transfer_part(s, run_it: bool):
             if not run_it:
                 return s, {k: jnp.zeros(()) for k in names["transfer"]}
             return self.transfer_step(s, images, k_style, k_content)
 
-        def both(s, run_it: bool):
-            s, adversarial = adversary_part(s, run_it)
-            s, transfer = transfer_part(s, run_it)
-            return s, {**adversarial, **transfer}
+        def adversary_part(s, run_it: bool):
+            if not run_it:
+                return s, {k: jnp.zeros(()) for k in names["adversarial"]}
+            return self.adversarial_step(s, images, k_adversary)
 
+        def both(s, run_it: bool):  # Algorithm 1: the transfer nets first, then the encoder's adversarial step
+            s, transfer = transfer_part(s, run_it)
+            s, adversarial = adversary_part(s, run_it)
+            return s, {**transfer, **adversarial}
+
+        s = state.replace(step=step)
         if c.encoder_adv_every == c.transfer_every:
             # One cond per update: the adversarial and transfer steps fall on the same updates.
             s, cibc_metrics = jax.lax.cond(_due(step, c.transfer_every), lambda x: both(x, True),
                                            lambda x: both(x, False), s)
         else:
-            s, adversarial = jax.lax.cond(_due(step, c.encoder_adv_every), lambda x: adversary_part(x, True),
-                                          lambda x: adversary_part(x, False), s)
             s, transfer = jax.lax.cond(_due(step, c.transfer_every), lambda x: transfer_part(x, True),
                                        lambda x: transfer_part(x, False), s)
-            cibc_metrics = {**adversarial, **transfer}
+            s, adversarial = jax.lax.cond(_due(step, c.encoder_adv_every), lambda x: adversary_part(x, True),
+                                          lambda x: adversary_part(x, False), s)
+            cibc_metrics = {**transfer, **adversarial}
+        base, metrics = self.base.update_at(s.base, batch, k_base, position)  # then critic and actor
+        s = s.replace(base=base)
         adversarial_ran = _due(step, c.encoder_adv_every).astype(jnp.float32)
         transfer_ran = _due(step, c.transfer_every).astype(jnp.float32)
         counts = {**metrics["counts"], **{k: adversarial_ran for k in names["adversarial"]},
