@@ -81,3 +81,15 @@ def test_random_shift_is_a_shifted_crop_of_the_padded_image():
         assert matches, f"image {i} is not a crop of its padded original"
         offsets.append(matches[0])
     assert len(set(offsets)) > 1, "every image got the same shift"
+
+
+def test_style_sources_never_pair_an_image_with_itself():
+    from cibc_jax.agent.cibc_losses import style_sources
+    for b in (2, 3, 8):
+        for i in range(50):
+            src = np.asarray(style_sources(jax.random.PRNGKey(i), b))
+            assert src.shape == (b,) and ((0 <= src) & (src < b)).all()
+            assert (src != np.arange(b)).all(), (b, src)  # "another image"
+            if b > 2:  # one x' for every row but x' itself (Algorithm 2), which gets another
+                first = np.bincount(src).argmax()
+                assert (src == first).sum() == b - 1 and src[first] != first

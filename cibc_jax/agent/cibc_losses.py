@@ -22,13 +22,23 @@ class CIBCLosses:
     adversarial_loss: Callable
 
 
+def style_sources(key: jax.Array, b: int) -> jax.Array:
+    """(B,) the image x' each x_j is randomised with (Algorithm 2): one x' drawn for the batch, and
+    for x' itself another image drawn from the rest, so that no image is paired with itself
+    ("another image")."""
+    k_first, k_other = jax.random.split(key)
+    first = jax.random.randint(k_first, (), 0, b)
+    other = (first + 1 + jax.random.randint(k_other, (), 0, max(b - 1, 1))) % b
+    return jnp.where(jnp.arange(b) == first, other, first)
+
+
 def make_cibc_losses(config, transfer, features: Callable) -> CIBCLosses:
     """`config` a CIBCConfig, `transfer` the TransferNet module, `features(encoder_params, images)` G_f."""
     eps = config.norm_eps
 
     def _source_and_alpha(key, b):
         k_src, k_alpha = jax.random.split(key)
-        source = jax.random.randint(k_src, (), 0, b)  # one x' for every j (Algorithm 2)
+        source = style_sources(k_src, b)
         if config.style_alpha == "uniform":
             alpha = jax.random.uniform(k_alpha, (b, 1, 1, 1))
         else:
@@ -41,7 +51,7 @@ def make_cibc_losses(config, transfer, features: Callable) -> CIBCLosses:
         y = transfer.apply({"params": style_params["net"]}, images)
         chex.assert_equal_shape([y, images])
         source, alpha = _source_and_alpha(key, b)
-        mixed = style_randomize(y, y[source][None], alpha, eps)
+        mixed = style_randomize(y, y[source], alpha, eps)
         anchors, candidates = features(encoder_params, y), features(encoder_params, mixed)
         logits = info_nce_logits(anchors, candidates, w_style)
         chex.assert_shape(logits, (b, b))
@@ -53,7 +63,7 @@ def make_cibc_losses(config, transfer, features: Callable) -> CIBCLosses:
         y = transfer.apply({"params": content_params["net"]}, images)
         chex.assert_equal_shape([y, images])
         source, _ = _source_and_alpha(key, b)
-        mixed = content_randomize(y, y[source][None], eps)
+        mixed = content_randomize(y, y[source], eps)
         anchors, candidates = features(encoder_params, y), features(encoder_params, mixed)
         logits = info_nce_logits(anchors, candidates, content_params["w"])
         chex.assert_shape(logits, (b, b))
