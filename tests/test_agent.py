@@ -46,6 +46,15 @@ def state():
     return CIBC.init(jax.random.PRNGKey(0), OBS, A)
 
 
+def assert_equal_but_for_tiny_gradients(a, b, lr=1e-3):
+    """Two trees computed by different programs after an Adam step: equal to rounding except where a
+    gradient sat near Adam's 1e-8 epsilon and g / (|g| + eps) turned 1e-9 noise into part of a step
+    (under 1% of the entries, each by less than two steps: +lr and -lr where the sign flipped)."""
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        diff = np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))
+        assert np.mean(diff > 1e-5) < 0.01 and diff.max() < 2 * lr, (np.mean(diff > 1e-5), diff.max())
+
+
 def _sac_parts(s):
     return CIBC.base.parts(s.base.action_size)
 
@@ -140,9 +149,12 @@ def test_one_update_follows_algorithm_1s_order(batch):
     by_hand, _ = cibc.adversarial_step(by_hand, images, k_adversary)
     base, _ = cibc.base.update(by_hand.base, batch, k_base)
     chex.assert_trees_all_close(new.style, by_hand.style, rtol=1e-5, atol=1e-6)
-    chex.assert_trees_all_close(new.w_style, by_hand.w_style, rtol=1e-5, atol=1e-6)
-    chex.assert_trees_all_close(new.base.critic, base.critic, rtol=1e-4, atol=1e-5)
-    chex.assert_trees_all_close(new.base.actor, base.actor, rtol=1e-4, atol=1e-5)
+    for got, want in ((new.w_style, by_hand.w_style), (new.base.critic, base.critic), (new.base.actor, base.actor)):
+        assert_equal_but_for_tiny_gradients(got, want)
+    # Out of order it differs everywhere: the base update before the transfer and adversarial steps.
+    wrong, _ = cibc.base.update(s0.base, batch, k_base)
+    assert np.mean(np.abs(np.asarray(wrong.critic["encoder"]["fc"]["kernel"])
+                          - np.asarray(new.base.critic["encoder"]["fc"]["kernel"])) > 1e-5) > 0.1
 
 
 @pytest.mark.slow
