@@ -85,7 +85,7 @@ class Layout:
     num_envs: int             # N, training envs per seed
     eval_episodes: int        # E, envs per seed and cohort
     cohorts: int              # K
-    eval_iterations: tuple    # iteration after which each evaluation starts (sorted)
+    eval_iterations: tuple    # iteration after which each evaluation starts (sorted; 0: before training)
     episode_steps: int        # agent steps of one episode (T)
     updates: Fraction         # updates per iteration and seed (N x updates per agent step), exactly
     init_steps: int
@@ -179,8 +179,29 @@ def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed:
                   results=jnp.full((n_seeds, n_evals), jnp.nan), done=jnp.zeros((n_seeds, n_evals), bool),
                   video=jnp.zeros((n_seeds, layout.episode_steps + 1) + frames, jnp.uint8),
                   video_index=jnp.full((n_seeds,), -1, jnp.int32))
+    if layout.eval_iterations and layout.eval_iterations[0] == 0:  # evaluation 0 runs the initial policy
+        evals, rng = start_evaluation(layout, evals, env_state.info["rng"], policies(agent, agents, n_seeds),
+                                      jnp.int32(0), per_seed[:, 3])
+        env_state = env_state.replace(info={**env_state.info, "rng": rng})
     return Carry(agents=agents, buffers=buffers, env_state=env_state, key=per_seed[:, 2], eval_key=per_seed[:, 3],
                  iteration=jnp.zeros((), jnp.int32), stats=_empty_stats(names, n_seeds), evals=evals)
+
+
+def start_evaluation(layout: Layout, evals: Evals, env_rng: jax.Array, frozen, position: jax.Array, eval_key):
+    """Evaluation `position` starts: `frozen` (every seed's policy_params) goes into cohort slot
+    `position % K`, whose envs restart at the next step from keys fixed by the evaluation's index."""
+    n_seeds, n_train, n_eval = layout.seeds, layout.num_envs, layout.eval_episodes
+    slot = position % layout.cohorts
+    policy = jax.tree.map(lambda store, x: store.at[:, slot].set(x), evals.policy, frozen)
+    rngs = jax.vmap(lambda kk: jax.random.split(jax.random.fold_in(kk, position), n_eval))(eval_key)
+    rng_by_seed = env_rng.reshape((n_seeds, layout.envs_per_seed) + env_rng.shape[1:])
+    rng_by_seed = jax.lax.dynamic_update_slice_in_dim(rng_by_seed, rngs, n_train + slot * n_eval, axis=1)
+    evals = evals.replace(
+        policy=policy, index=evals.index.at[:, slot].set(position),
+        restarting=evals.restarting.at[:, slot].set(True),
+        ended=evals.ended.at[:, slot].set(False), returns=evals.returns.at[:, slot].set(0.0),
+        video_index=jnp.full((n_seeds,), position, jnp.int32), video=jnp.zeros_like(evals.video))
+    return evals, rng_by_seed.reshape(env_rng.shape)
 
 
 def updates_this_iteration(updates: Fraction, iteration: jax.Array) -> tuple[int, jax.Array]:
@@ -359,18 +380,7 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
 
         def start(args):
             evals, env_rng = args
-            slot = position % n_cohorts
-            frozen = policies(agent, agents, n_seeds)
-            policy = jax.tree.map(lambda store, x: store.at[:, slot].set(x), evals.policy, frozen)
-            rngs = jax.vmap(lambda kk: jax.random.split(jax.random.fold_in(kk, position), n_eval))(carry.eval_key)
-            rng_by_seed = by_seed(env_rng)
-            rng_by_seed = jax.lax.dynamic_update_slice_in_dim(rng_by_seed, rngs, n_train + slot * n_eval, axis=1)
-            return evals.replace(
-                policy=policy, index=evals.index.at[:, slot].set(position),
-                restarting=evals.restarting.at[:, slot].set(True),
-                ended=evals.ended.at[:, slot].set(False), returns=evals.returns.at[:, slot].set(0.0),
-                video_index=jnp.full((n_seeds,), position, jnp.int32),
-                video=jnp.zeros_like(evals.video)), flat(rng_by_seed)
+            return start_evaluation(layout, evals, env_rng, policies(agent, agents, n_seeds), position, carry.eval_key)
 
         evals, env_rng = jax.lax.cond(due, start, lambda args: args, (evals, env_state.info["rng"]))
         return evals, env_state.replace(info={**env_state.info, "rng": env_rng})

@@ -17,7 +17,8 @@ from cibc_jax.config import TrainConfig
 class Schedule:
     frames_per_iteration: int       # per seed
     total_iterations: int
-    eval_iterations: tuple          # after which iterations an evaluation starts (the last is the end)
+    eval_iterations: tuple          # after which iterations an evaluation starts: 0 (before training, as CURL
+                                    # and DrQ-v2 evaluate), then every eval_every frames, the last at the end
     checkpoint_iterations: tuple    # after which iterations a checkpoint is due (the last is the end)
     updates_per_iteration: Fraction  # per seed: num_envs x updates_per_step, exactly
     notes: tuple = ()
@@ -55,6 +56,6 @@ def make_schedule(cfg: TrainConfig) -> Schedule:
                      f"denominator of at most 1000)")
     updates = rate * cfg.num_envs
     return Schedule(frames_per_iteration=per_iteration, total_iterations=total,
-                    eval_iterations=tuple(_points(cfg.eval_every, per_iteration, total)),
+                    eval_iterations=(0,) + tuple(_points(cfg.eval_every, per_iteration, total)),
                     checkpoint_iterations=tuple(_points(cfg.ckpt_every, per_iteration, total)),
                     updates_per_iteration=updates, notes=tuple(notes))

@@ -18,7 +18,7 @@ from PIL import Image
 from cibc_jax import envs, loop, runner, seeds
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import BatchSpec, make_agent, protocol
-from tiny import TINY, without_timings
+from tiny import TINY, as_logged, without_timings
 
 pytestmark = pytest.mark.slow
 
@@ -57,7 +57,7 @@ def test_tiny_run_writes_every_artefact(full_run):
     assert [r["frames"] for r in train_rows] == [1024, 2048]
     # Warm-up: 64 random agent steps = 32 iterations of 2 envs; updates run from the 32nd on.
     assert [r["updates"] for r in train_rows] == [33, 64]
-    assert [(r["eval"], r["frames"]) for r in eval_rows] == [(0, 1024), (1, 2048)]
+    assert [(r["eval"], r["frames"]) for r in eval_rows] == [(0, 0), (1, 1024), (2, 2048)]  # 0: before training
     for row in eval_rows:
         assert len(row["eval_return"]) == 2 and all(0 <= r <= 1000 for r in row["eval_return"])
     assert np.isfinite(train_rows[-1]["critic_loss"]).all()
@@ -82,10 +82,10 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
     at_64, _ = rd.RunDir(out).restore(template, TINY)
     second = runner.train(TINY, out, resume=True, progress=False, say=lambda _: None)
     assert second.complete
-    assert without_timings(first.rows + second.rows) == without_timings(full.rows)
-    # Evaluation 0 ran the agent exactly as it was after iteration 64.
+    assert as_logged(first.rows + second.rows) == as_logged(full.rows)
+    # Evaluation 1 ran the agent exactly as it was after iteration 64 (in cohort slot 1 % 2).
     final, _ = rd.RunDir(out).restore(template, TINY)
-    frozen = jax.tree.map(lambda x: x[:, 0], final.evals.policy)
+    frozen = jax.tree.map(lambda x: x[:, 1], final.evals.policy)
     chex.assert_trees_all_equal(frozen.encoder, at_64.agents.base.critic["encoder"])
     chex.assert_trees_all_equal(frozen.actor, at_64.agents.base.actor)
 
@@ -100,10 +100,12 @@ def test_resume_after_a_kill_between_checkpoints_logs_nothing_twice(full_run, tm
         f.write('{"kind": "train", "iterat')
     resumed = runner.train(TINY, out, resume=True, progress=False, say=lambda _: None)
     rows = rd.read_rows(out)
-    assert without_timings(rows) == without_timings(full.rows)
+    assert as_logged(rows) == as_logged(full.rows)
     assert len({(r["kind"], r["frames"]) for r in rows}) == len(rows)  # no row twice
     dropped = open(os.path.join(out, rd.DROPPED)).read().splitlines()
-    assert len(dropped) == 4  # the train row at 2048, both eval rows and the cut line
+    # Every row logged after the checkpoint (the train row at 2048 and the eval rows that ended after
+    # iteration 96) and the cut line.
+    assert len(dropped) == sum(r["logged_at"] > 96 for r in full.rows) + 1 >= 4
     assert resumed.complete
 
 
@@ -132,8 +134,12 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
         return state.metrics["episode_return"].mean(1)
 
     eval_rows = [r for r in result.rows if r["kind"] == "eval"]
-    for index in (0, 1):
-        frozen = jax.tree.map(lambda x: x[:, index], carry.evals.policy)  # policy_params, per seed
+    # Evaluation 0 ran the initial agents; the last K evaluations' frozen policies are in their slots.
+    initial = loop.policies(agent, loop.init_carry(agent, env, layout, TINY.replay_capacity, TINY.seed).agents,
+                            TINY.seeds)
+    assert layout.cohorts == 2
+    for index in (0, 1, 2):
+        frozen = initial if index == 0 else jax.tree.map(lambda x: x[:, index % layout.cohorts], carry.evals.policy)
         expected = episodes(frozen, carry.eval_key, index)
         np.testing.assert_allclose(eval_rows[index]["eval_return"], expected, rtol=1e-4, atol=1e-3)
 

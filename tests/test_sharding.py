@@ -26,10 +26,12 @@ def _run(devices, out):
 def test_four_sharded_seeds_match_unsharded(tmp_path):
     sharded = _run(4, str(tmp_path / "sharded"))
     single = _run(1, str(tmp_path / "single"))
-    assert [r["kind"] for r in sharded] == [r["kind"] for r in single] == ["train", "eval"]
+    assert [r["kind"] for r in sharded] == [r["kind"] for r in single] == ["train", "eval", "eval"]
     a, b = sharded[0], single[0]
     assert set(a) == set(b) and len(a["critic_loss"]) == 4
-    a["eval_return"], b["eval_return"] = sharded[1]["eval_return"], single[1]["eval_return"]
+    a["eval_return"], b["eval_return"] = sharded[2]["eval_return"], single[2]["eval_return"]
+    # Evaluation 0 (the initial policies) runs before any update: the same to rounding.
+    np.testing.assert_allclose(sharded[1]["eval_return"], single[1]["eval_return"], rtol=1e-4)
     for key in set(a) - TIMINGS - {"kind"}:
         if a[key] == b[key]:
             continue

@@ -22,3 +22,9 @@ TIMINGS = {"seconds", "fps_per_seed", "logged_at", "device"}  # differ between o
 
 def without_timings(rows):
     return [{k: v for k, v in r.items() if k not in TIMINGS} for r in rows]
+
+
+def as_logged(rows):
+    """Rows without timings, in a canonical order: an evaluation's row is written when its episodes
+    end, which falls in whichever chunk is running then, so its place among the rows varies."""
+    return sorted(without_timings(rows), key=lambda r: (r["kind"], r.get("eval", -1), r["iteration"]))
