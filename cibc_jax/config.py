@@ -102,6 +102,78 @@ class SACConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DrQV2Config:
+    """DrQ-v2 (Yarats et al. 2021), as facebookresearch/drqv2's `cfgs/config.yaml` sets it; per-task
+    values (n-step, the std schedule's length) come from its `cfgs/task` (cibc_jax.defaults)."""
+
+    num_filters: int = _f(32, "conv channels of DrQ-v2's encoder")
+    feature_dim: int = _f(50, "the actor's and critic's trunk width")
+    hidden_dim: int = _f(1024, "actor/critic MLP width")
+    lr: float = _f(1e-4, "Adam step of the encoder, actor and critic")
+    critic_tau: float = _f(0.01, "target critic soft-update rate (critic_target_tau)")
+    std_start: float = _f(1.0, "the exploration std schedule linear(start, end, steps): start")
+    std_end: float = _f(0.1, "the std schedule's end")
+    std_steps: int = _f(500_000, "agent steps over which the std falls (easy tasks 100000, medium 500000)")
+    std_clip: float = _f(0.3, "noise clip of the policy samples in the losses (stddev_clip)")
+    n_step: int = _f(3, "n-step returns (1 for the walker tasks)")
+    discount: float = _f(0.99, "discount gamma")
+    shift_pad: int = _f(4, "random-shift padding in pixels")
+    compute_dtype: Literal["float32", "bfloat16"] = _f("float32", "dtype of convs and matmuls (params, losses and optimiser states stay float32)")
+
+    def __post_init__(self):
+        _at_least(self, 1, "num_filters", "feature_dim", "hidden_dim", "std_steps", "n_step")
+        _at_least(self, 0, "shift_pad")
+        _positive(self, "lr", "std_start", "std_end", "std_clip")
+        _unit_interval(self, "critic_tau", "discount")
+        _literal_choices(self)
+
+    def min_image_size(self) -> int:
+        return 4 * 3 + 3  # four 3x3 VALID convs, the first of stride 2
+
+
+@dataclasses.dataclass(frozen=True)
+class CURLConfig:
+    """CURL (Laskin et al. 2020), as MishaLaskin/curl's train.py and the paper's hyperparameter table
+    set it (per-task learning rate and batch size: cibc_jax.defaults)."""
+
+    num_filters: int = _f(32, "conv channels of the encoder")
+    num_conv_layers: int = _f(4, "3x3 convs, strides 2,1,1,1, VALID")
+    feature_dim: int = _f(50, "encoder output features")
+    hidden_dim: int = _f(1024, "actor/critic MLP width")
+    log_std_min: float = _f(-10.0, "policy log-std lower bound")
+    log_std_max: float = _f(2.0, "policy log-std upper bound")
+    critic_lr: float = _f(1e-3, "critic Adam step (2e-4 for cheetah)")
+    actor_lr: float = _f(1e-3, "actor Adam step (2e-4 for cheetah)")
+    encoder_lr: float = _f(1e-3, "the contrastive step's Adam step of the encoder and W (2e-4 for cheetah)")
+    alpha_lr: float = _f(1e-4, "temperature Adam step")
+    critic_beta1: float = _f(0.9, "critic Adam beta1")
+    actor_beta1: float = _f(0.9, "actor Adam beta1")
+    alpha_beta1: float = _f(0.5, "temperature Adam beta1")
+    init_temperature: float = _f(0.1, "initial SAC temperature alpha")
+    discount: float = _f(0.99, "discount gamma")
+    critic_tau: float = _f(0.01, "target Q soft-update rate")
+    encoder_tau: float = _f(0.05, "target (momentum) encoder soft-update rate")
+    actor_update_every: int = _f(2, "updates between actor/temperature steps")
+    target_update_every: int = _f(2, "updates between target soft updates")
+    curl_update_every: int = _f(1, "updates between contrastive steps (cpc_update_freq)")
+    image_size: int = _f(84, "the random (training) and centre (acting) crop of the --size render")
+    compute_dtype: Literal["float32", "bfloat16"] = _f("float32", "dtype of convs and matmuls (params, losses and optimiser states stay float32)")
+
+    def __post_init__(self):
+        _at_least(self, 1, "num_filters", "num_conv_layers", "feature_dim", "hidden_dim", "actor_update_every",
+                  "target_update_every", "curl_update_every")
+        _positive(self, "critic_lr", "actor_lr", "encoder_lr", "alpha_lr", "init_temperature")
+        _unit_interval(self, "discount", "critic_tau", "encoder_tau", "critic_beta1", "actor_beta1", "alpha_beta1")
+        if not self.log_std_min < self.log_std_max:
+            raise ConfigError(f"log_std_min {self.log_std_min} must be below log_std_max {self.log_std_max}")
+        _at_least(self, 4 * (self.num_conv_layers - 1) + 3, "image_size")
+        _literal_choices(self)
+
+    def min_image_size(self) -> int:
+        return self.image_size  # the render must hold the crop
+
+
+@dataclasses.dataclass(frozen=True)
 class CIBCConfig:
     """The CIBC wrapper over a base agent: the style and content transfer networks, their InfoNCE
     updates and the encoder's adversarial term. Sources: the CIBC paper, SagNet (Nam et al. 2021)
@@ -143,7 +215,7 @@ class CIBCConfig:
 
 
 # The base agents by name: `--agent NAME`, and `"name"` in config.json's `agent` entry.
-AGENT_CONFIGS: dict[str, type] = {"sac": SACConfig}
+AGENT_CONFIGS: dict[str, type] = {"sac": SACConfig, "drqv2": DrQV2Config, "curl": CURLConfig}
 
 
 def agent_name(config) -> str:
@@ -190,11 +262,13 @@ class TrainConfig:
                   "eval_episodes", "ckpt_every", "keep_checkpoints", "frame_stack")
         _at_least(self, 0, "init_steps", "action_repeat", "seed")
         _positive(self, "updates_per_step", "chunk_seconds")
+        agent_name(self.agent)
         smallest = self.agent.min_image_size()
         for name in ("height", "width"):
             if getattr(self, name) < smallest:
-                raise ConfigError(f"{name} must be >= {smallest} (the encoder's {self.agent.num_conv_layers} "
-                                  f"3x3 convs need it), got {getattr(self, name)}")
+                need = (f"CURL's {smallest}x{smallest} crop needs it" if isinstance(self.agent, CURLConfig)
+                        else f"the encoder's 3x3 convs need it")
+                raise ConfigError(f"{name} must be >= {smallest} ({need}), got {getattr(self, name)}")
         _literal_choices(self)
         agent_name(self.agent)
         if self.cibc is not None and not isinstance(self.cibc, CIBCConfig):

@@ -135,10 +135,12 @@ def reset_stats(carry: Carry) -> Carry:
     return carry.replace(stats=zeroed.replace(physics_finite=jnp.ones_like(carry.stats.physics_finite)))
 
 
-def sample_batch(agent, buffer: replay.ReplayBuffer, key: jax.Array, batch_size: int) -> dict:
-    """One replay batch as `agent.batch_spec` asks for it (its keys, its n-step return)."""
+def sample_batch(agent, buffer: replay.ReplayBuffer, key: jax.Array, batch_size: int, agent_steps=0) -> dict:
+    """One replay batch as `agent.batch_spec` asks for it (its keys, its n-step return), with
+    `agent_steps` (the agent steps taken so far) where the spec names it."""
     spec = agent.batch_spec
     batch = replay.sample(buffer, key, batch_size, spec.n_step, spec.discount)
+    batch["agent_steps"] = jnp.asarray(agent_steps, jnp.int32)
     return {name: batch[name] for name in spec.keys}
 
 
@@ -274,11 +276,11 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
             ended[:, tr], by_seed(stepped.obs[..., -3:])[:, tr])
 
     # ---- 4. update ----------------------------------------------------------------------------------
-    def learn_block(agents, buffers, block_keys, size: int):
+    def learn_block(agents, buffers, block_keys, size: int, agent_steps):
         """`size` updates per seed on fresh batches: (agents, (metric sums, counts) per seed)."""
         keys_per_update = jax.vmap(lambda kk: jax.random.split(kk, 2 * size))(block_keys)
         sample_keys, learn_keys = keys_per_update[:, :size], keys_per_update[:, size:]
-        batches = jax.vmap(jax.vmap(lambda b, kk: sample_batch(agent, b, kk, layout.batch_size),
+        batches = jax.vmap(jax.vmap(lambda b, kk: sample_batch(agent, b, kk, layout.batch_size, agent_steps),
                                     in_axes=(None, 0)))(buffers, sample_keys)  # (S, size, B, ...)
         agents, metrics = learn(agents, batches, learn_keys)   # metrics (S, size)
         counts = metrics.pop("counts", {})
@@ -289,13 +291,15 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
     def update(carry: Carry, agents, buffers, key: jax.Array):
         """This iteration's updates: (agents, (metric sums, counts), iterations that updated, updates)."""
         extra_due = updates_this_iteration(layout.updates, carry.iteration)[1]
+        agent_steps = carry.iteration * n_train  # taken before this iteration's (DrQ-v2's global_step)
 
         def static_updates(agents):
             if every == 0:
-                template = jax.eval_shape(lambda a: learn_block(a, buffers, key, 1), agents)[1]
+                template = jax.eval_shape(lambda a: learn_block(a, buffers, key, 1, agent_steps), agents)[1]
                 return agents, jax.tree.map(lambda t: jnp.zeros(t.shape, t.dtype), template)
             block_keys = jax.vmap(lambda kk: jax.random.split(kk, every // block), out_axes=1)(key)
-            agents, (sums, made) = jax.lax.scan(lambda a, kk: learn_block(a, buffers, kk, block), agents, block_keys)
+            agents, (sums, made) = jax.lax.scan(lambda a, kk: learn_block(a, buffers, kk, block, agent_steps),
+                                                agents, block_keys)
             return agents, jax.tree.map(lambda m: jnp.sum(m, 0), (sums, made))
 
         def do_updates(agents):
@@ -305,7 +309,7 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
             extra_keys = jax.vmap(lambda kk: jax.random.fold_in(kk, every))(key)
 
             def one_more(agents):
-                agents, more = learn_block(agents, buffers, extra_keys, 1)
+                agents, more = learn_block(agents, buffers, extra_keys, 1, agent_steps)
                 return agents, jax.tree.map(jnp.add, totals, more)
 
             agents, totals = jax.lax.cond(extra_due, one_more, lambda a: (a, totals), agents)

@@ -10,7 +10,7 @@ import pytest
 
 from cibc_jax import cli, runner
 from cibc_jax import run_dir as rd
-from cibc_jax.config import CIBCConfig, SACConfig, TrainConfig
+from cibc_jax.config import CIBCConfig, CURLConfig, DrQV2Config, SACConfig, TrainConfig
 from tiny import TINY, TINY_FLAGS
 
 HERE = os.path.dirname(__file__)
@@ -18,7 +18,7 @@ HERE = os.path.dirname(__file__)
 
 def test_every_config_field_is_a_flag_with_its_default():
     text = " ".join(cli.build_parser().format_help().split())
-    for klass in (TrainConfig, SACConfig, CIBCConfig):
+    for klass in (TrainConfig, SACConfig, DrQV2Config, CURLConfig, CIBCConfig):
         for field in dataclasses.fields(klass):
             if field.name not in ("agent", "cibc"):
                 assert cli._flag(field.name) in text, field.name
@@ -49,6 +49,27 @@ def test_new_runs_start_from_the_per_task_reference_settings():
     assert walker.agent.critic_lr == walker.agent.actor_lr == 1e-3
 
 
+def test_each_agent_starts_from_its_references_settings():
+    """--agent drqv2: drqv2's cfgs (walker: easy, 1-step returns, batch 512; 4000 seed frames at
+    action repeat 2; one update every 2 steps); --agent curl: CURL's table (100 px renders cropped to
+    84, batch 128, cheetah 2e-4 and batch 512). CIBC is off for them unless --cibc."""
+    parse = lambda argv: cli.config_from_flags(vars(cli.build_parser().parse_args(argv)))  # noqa: E731
+    drq = parse(["--agent", "drqv2"])
+    assert drq.cibc is None and drq.agent == DrQV2Config(std_steps=100_000, n_step=1)
+    assert (drq.batch_size, drq.init_steps, drq.updates_per_step, drq.action_repeat) == (512, 2000, 0.5, 2)
+    assert drq.to_dict()["agent"]["name"] == "drqv2"
+    run = parse(["--agent", "drqv2", "--task", "quadruped_run"])
+    assert (run.agent.std_steps, run.agent.n_step, run.batch_size, run.replay_capacity) == (500_000, 3, 256, 100_000)
+    curl = parse(["--agent", "curl"])
+    assert curl.cibc is None and (curl.height, curl.width, curl.batch_size) == (100, 100, 128)
+    assert curl.agent == CURLConfig()
+    cheetah = parse(["--agent", "curl", "--task", "cheetah_run"])
+    assert cheetah.batch_size == 512 and cheetah.agent.encoder_lr == cheetah.agent.critic_lr == 2e-4
+    both = parse(["--agent", "drqv2", "--cibc", "--transfer-every", "7"])
+    assert both.cibc == CIBCConfig(transfer_every=7) and isinstance(both.agent, DrQV2Config)
+    assert parse(["--agent", "drqv2", "--lr", "3e-4", "--batch-size", "64"]).agent.lr == 3e-4
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--size", "14"], "height must be >= 15"),
     (["--action-repeat", "-1"], "action_repeat must be >= 0"),
@@ -67,6 +88,11 @@ def test_new_runs_start_from_the_per_task_reference_settings():
     (["--no-cibc", "--transfer-every", "5"], "--transfer-every is a CIBC option, and CIBC is off"),
     (["--no-style", "--no-content"], "for the base agent alone use --no-cibc"),
     (["--agent", "ppo"], "invalid choice: 'ppo'"),
+    (["--agent", "drqv2", "--critic-lr", "1e-3"], "--critic-lr does not apply to --agent drqv2"),
+    (["--agent", "sac", "--std-clip", "0.2"], "--std-clip does not apply to --agent sac"),
+    (["--agent", "drqv2", "--transfer-every", "5"], "--transfer-every is a CIBC option, and CIBC is off"),
+    (["--agent", "curl", "--size", "80"], "height must be >= 84"),
+    (["--agent", "curl", "--size", "84", "--image-size", "90"], "height must be >= 90"),
 ])
 def test_bad_input_is_one_clear_line_and_writes_nothing(argv, message, tmp_path, capsys):
     out = tmp_path / "never"

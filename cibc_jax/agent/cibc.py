@@ -179,7 +179,7 @@ class CIBC:
         s = s.replace(base=base)
         adversarial_ran = _due(step, c.encoder_adv_every).astype(jnp.float32)
         transfer_ran = _due(step, c.transfer_every).astype(jnp.float32)
-        counts = {**metrics["counts"], **{k: adversarial_ran for k in names["adversarial"]},
+        counts = {**metrics.get("counts", {}), **{k: adversarial_ran for k in names["adversarial"]},
                   **{k: transfer_ran for k in names["transfer"]}}
         return s, {**metrics, **cibc_metrics, "counts": counts}
 

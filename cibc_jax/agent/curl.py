@@ -3,7 +3,8 @@ momentum-encoder bilinear contrastive loss, on random 84x84 crops of 100x100 ren
 
 One update, in the reference's order: the critic (soft Bellman residual, trains the encoder);
 every `actor_update_every` updates the actor (its own Linear+LayerNorm head on the critic's
-stop-gradient conv features) and the temperature; every `target_update_every` the target
+conv features, recomputed after the critic's step since the reference ties the actor's convs to
+the critic's, and stop-gradient) and the temperature; every `target_update_every` the target
 critic (Q heads tau 0.01, encoder tau 0.05); every `curl_update_every` the contrastive step:
 anchors z_a = f_q(crop_1(obs)), positives z_pos = f_k(crop_2(obs)) from the momentum (target)
 encoder, logits z_a W z_pos^T minus each row's max, cross-entropy with the positives on the
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from cibc_jax.agent.contrastive import info_nce_logits, info_nce_loss
 from cibc_jax.agent.protocol import BatchSpec, blocked_updates
 from cibc_jax.config import CURLConfig
 from cibc_jax.networks.curl import CURLActor, CURLEncoder, CURLQ, center_crop, random_crop
@@ -205,25 +207,25 @@ class CURL:
         def critic_loss(critic):
             h = convs_of(critic["encoder"], obs)
             z = head_of(critic["encoder"], h)
-            k_pi, _ = jax.random.split(k_critic)
             next_h = jax.lax.stop_gradient(convs_of(critic["encoder"], next_obs))
             next_mean, next_log_std = m.actor.apply({"params": state.actor}, next_h)
-            next_action, next_log_prob = squashed_sample(k_pi, next_mean, next_log_std)
+            next_action, next_log_prob = squashed_sample(k_critic, next_mean, next_log_std)
             tq1, tq2 = m.q.apply({"params": state.critic_target["q"]}, encode(state.critic_target["encoder"], next_obs),
                                  next_action)
             target_v = jnp.minimum(tq1, tq2) - alpha * next_log_prob
             target = jax.lax.stop_gradient(batch["reward"] + (1.0 - batch["terminal"]) * c.discount * target_v)
             q1, q2 = m.q.apply({"params": critic["q"]}, z, batch["action"])
             loss = jnp.mean((q1 - target) ** 2) + jnp.mean((q2 - target) ** 2)
-            return loss, {"critic_loss": loss, "q_mean": jnp.mean(q1), "target_q": jnp.mean(target),
-                          "h": jax.lax.stop_gradient(h)}
+            return loss, {"critic_loss": loss, "q_mean": jnp.mean(q1), "target_q": jnp.mean(target)}
 
         grads, aux = jax.grad(critic_loss, has_aux=True)(state.critic)
-        h = aux.pop("h")
         updates, critic_opt_state = m.critic_opt.update(grads, state.critic_opt_state, state.critic)
         critic = optax.apply_updates(state.critic, updates)
 
         def actor_run(_):
+            # The actor's convs are the critic's (tied in the reference), read after the critic's step.
+            h = jax.lax.stop_gradient(convs_of(critic["encoder"], obs))
+
             def loss_fn(actor_params, log_alpha):
                 mean, log_std = m.actor.apply({"params": actor_params}, h)
                 pi, log_prob = squashed_sample(k_actor, mean, log_std)
@@ -260,10 +262,8 @@ class CURL:
             z_pos = jax.lax.stop_gradient(encode(critic_target["encoder"], positives))
 
             def loss_fn(params):
-                z_a = encode(params["encoder"], obs)
-                logits = z_a @ (params["w"] @ z_pos.T)
-                logits = logits - jax.lax.stop_gradient(jnp.max(logits, axis=1, keepdims=True))
-                return -jnp.mean(jnp.diagonal(jax.nn.log_softmax(logits, axis=1)))
+                # CURL's compute_logits (z_a W z_pos^T, each row's max off) and its cross-entropy.
+                return info_nce_loss(info_nce_logits(encode(params["encoder"], obs), z_pos, params["w"]))
 
             loss, g = jax.value_and_grad(loss_fn)({"encoder": critic["encoder"], "w": state.w})
             e_updates, encoder_opt_state = m.encoder_opt.update(g["encoder"], state.encoder_opt_state,

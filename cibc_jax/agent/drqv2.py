@@ -187,6 +187,10 @@ class DrQV2:
                             critic_opt_state=critic_opt_state, agent_steps=agent_steps, step=state.step + 1)
         return new, {**aux, "actor_loss": a_loss, **a_aux, "actor_entropy": entropy, "std": std}
 
+    def update_at(self, state: DrQV2State, batch: dict, key, position):
+        """One update (every part runs in every update: `position` changes nothing)."""
+        return self.update(state, batch, key)
+
     def update_many(self, state: DrQV2State, batches: dict, keys):
         return scan_updates(self.update, state, batches, keys)
 

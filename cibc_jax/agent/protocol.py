@@ -14,8 +14,9 @@ import jax.numpy as jnp
 
 AgentStateTree = Any
 
-# What `replay.sample` can provide; an agent's `batch_spec.keys` must be a subset.
-REPLAY_KEYS = ("obs", "next_obs", "action", "reward", "terminal", "discount")
+# What a batch can hold: replay's entries, and `agent_steps` (the agent steps taken so far, from the
+# loop: schedules such as DrQ-v2's exploration std read it). An agent's `batch_spec.keys` is a subset.
+REPLAY_KEYS = ("obs", "next_obs", "action", "reward", "terminal", "discount", "agent_steps")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 from cibc_jax.agent.cibc import CIBC
+from cibc_jax.agent.curl import CURL
+from cibc_jax.agent.drqv2 import DrQV2
 from cibc_jax.agent.sac import SAC
 from cibc_jax.config import TrainConfig
 
 # `--agent NAME` -> the base agent's class (its config class is `config.AGENT_CONFIGS[NAME]`).
-BASE_AGENTS = {"sac": SAC}
+BASE_AGENTS = {"sac": SAC, "drqv2": DrQV2, "curl": CURL}
 
 
 def make_agent(cfg: TrainConfig):
