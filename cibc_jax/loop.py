@@ -218,11 +218,21 @@ def updates_this_iteration(updates: Fraction, iteration: jax.Array) -> tuple[int
     return every, ((r + 1) * p) // q - (r * p) // q > every
 
 
+def reset_groups(layout: Layout) -> list[np.ndarray]:
+    """The env axis (seed-major: seed s's envs at s * envs_per_seed + j) split into reset groups: every
+    seed's training envs (their episodes end together), then each evaluation cohort's envs."""
+    per_seed = layout.envs_per_seed
+    seed_base = per_seed * np.arange(layout.seeds)[:, None]
+    spans = [(0, layout.num_envs)] + [(layout.num_envs + k * layout.eval_episodes,
+                                       layout.num_envs + (k + 1) * layout.eval_episodes) for k in range(layout.cohorts)]
+    return [(seed_base + np.arange(lo, hi)[None]).ravel() for lo, hi in spans]
+
+
 def make_chunk(agent, env: envs.Env, layout: Layout):
     """`chunk(carry, iterations, train) -> carry` for `layout.seeds` seeds (see the module docstring)."""
     n_seeds, n_train, n_cohorts, n_eval = layout.seeds, layout.num_envs, layout.cohorts, layout.eval_episodes
     per_seed_envs = layout.envs_per_seed
-    batched = envs.VmapAutoReset(env, n_seeds * per_seed_envs)
+    batched = envs.VmapAutoReset(env, n_seeds * per_seed_envs, reset_groups(layout))
     lo, hi = env.action_spec
     act_policy = seeds.act_seeds(layout.seed_loop, agent)
     act_greedy = seeds.act_seeds(layout.seed_loop, agent, deterministic=True)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from cibc_jax.envs.env import Env, State
 
@@ -16,16 +17,26 @@ class VmapAutoReset:
     logging in `info`: `terminal_obs` (the last observation before the reset, equal to
     `obs` where nothing ended) and `terminal_return` (its return, 0 where nothing ended).
 
-    The reset runs under one `lax.cond` on "any env ended" at the batch level, so it
-    costs nothing on the other steps (DMC episodes all end together). Under an outer
-    `vmap` that cond turns into a select and the reset would run every step: batch seeds
-    into `num_envs` or structure the loop per episode instead.
+    Resets run per *reset group* (`groups`: disjoint index sets over the env axis, default one
+    group of all envs): a group's `env.reset` runs under its own `lax.cond` on "one of its envs
+    ended", over that group's envs only. Envs whose episodes end in phase belong in one group
+    (the training envs of a DMC task: no early terminations, fixed episode length); an
+    evaluation cohort that starts mid-episode is a group of its own, so its ends do not re-run
+    the training envs' reset (cheetah's reset alone is 200 physics steps). Each env's key
+    advances only when that env restarts, so an env's episodes do not depend on the others'.
+    Under an outer `vmap` the conds turn into selects and every reset would run every step:
+    batch seeds into `num_envs` instead.
     """
 
-    def __init__(self, env: Env, num_envs: int):
+    def __init__(self, env: Env, num_envs: int, groups=None):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.env, self.num_envs = env, int(num_envs)
+        groups = [np.arange(num_envs)] if groups is None else [np.asarray(g, np.int32).ravel() for g in groups]
+        joined = np.sort(np.concatenate(groups))
+        if not np.array_equal(joined, np.arange(num_envs)):
+            raise ValueError(f"reset groups must split the {num_envs} envs into disjoint sets, each env once")
+        self.groups = tuple(groups)
 
     def __getattr__(self, name):
         return getattr(self.env, name)
@@ -62,18 +73,21 @@ class VmapAutoReset:
         terminal_obs = stepped.obs
         terminal_return = jnp.where(ended, stepped.metrics["episode_return"], 0.0)
 
-        def reset_ended(s: State) -> State:
-            keys = jax.vmap(jax.random.split)(s.info["rng"])           # (N, 2, key)
+        def pick(mask, new, old):
+            return jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
+
+        def reset_group(s: State, idx) -> State:
+            """Fresh episodes for the envs of group `idx` that renew; the group's others keep theirs."""
+            whole = len(idx) == self.num_envs
+            part = s if whole else jax.tree.map(lambda x: x[idx], s)
+            mask = renew[idx]
+            keys = jax.vmap(jax.random.split)(part.info["rng"])           # (n, 2, key)
             fresh = jax.vmap(self.env.reset)(keys[:, 1])
-            s = s.replace(info={**s.info, "rng": keys[:, 0]})
+            fresh = fresh.replace(done=part.done, truncated=part.truncated, reward=part.reward)
+            # The fresh state reports this step's flags (callers see the episode ended).
+            merged = jax.tree.map(lambda new, old: pick(mask, new, old), fresh, part)
+            return merged if whole else jax.tree.map(lambda full, sub: full.at[idx].set(sub), s, merged)
 
-            def pick(new, old):
-                mask = renew.reshape(renew.shape + (1,) * (new.ndim - 1))
-                return jnp.where(mask, new, old)
-
-            merged = jax.tree.map(pick, fresh, s)
-            # The fresh state reports this step's flags, so callers see the episode ended.
-            return merged.replace(done=s.done, truncated=s.truncated, reward=s.reward)
-
-        stepped = jax.lax.cond(jnp.any(renew), reset_ended, lambda s: s, stepped)
+        for idx in self.groups:
+            stepped = jax.lax.cond(jnp.any(renew[idx]), lambda s, idx=idx: reset_group(s, idx), lambda s: s, stepped)
         return self._annotate(stepped, terminal_obs, terminal_return)
