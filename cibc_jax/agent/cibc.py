@@ -105,8 +105,13 @@ class CIBC:
 
     # ---------------------------------------------------------------- the Agent protocol
     def init(self, key, obs_shape, action_size) -> CIBCState:
-        k_base, k_w_style, k_style, k_content, k_w_content = jax.random.split(key, 5)
-        base = self.base.init(k_base, obs_shape, action_size)
+        base = self.base.init(jax.random.split(key, 5)[0], obs_shape, action_size)
+        return self.init_around(key, base, obs_shape)
+
+    def init_around(self, key, base, obs_shape) -> CIBCState:
+        """CIBC's own parts (transfer nets, W_s, W_c, optimiser states) around a base state `base`
+        (the first of `key`'s five splits is the base's, unused here)."""
+        _, k_w_style, k_style, k_content, k_w_content = jax.random.split(key, 5)
         p, c = self.parts, self.config
         image = jnp.zeros((1,) + tuple(obs_shape), jnp.float32)
         dim = self.base.feature_dim
@@ -142,12 +147,21 @@ class CIBC:
 
     # ---------------------------------------------------------------- one update
     def update_at(self, state: CIBCState, batch: dict, key, position):
-        c = self.config
-        step = state.step + 1
         k_base, k_view, k_adversary, k_style, k_content = jax.random.split(key, 5)
-        names = self.metric_names()
         # The images G_f trains on (the base's view of the replay observations: its crop or shift).
         images = to_unit(self.base.encoder_view(batch["obs"], k_view))
+        s, cibc_metrics = self.cibc_update(state, images, k_adversary, k_style, k_content)
+        base, metrics = self.base.update_at(s.base, batch, k_base, position)  # then critic and actor
+        return s.replace(base=base), {**metrics, **cibc_metrics,
+                                      "counts": {**metrics.get("counts", {}), **cibc_metrics["counts"]}}
+
+    def cibc_update(self, state: CIBCState, images, k_adversary, k_style, k_content):
+        """CIBC's share of one update, before the base's (Algorithm 1): the transfer nets every
+        `transfer_every` updates, then the encoder's adversarial step every `encoder_adv_every`.
+        `images` float (B, H, W, C) in [0, 1]. (state, metrics with their `counts`)."""
+        c = self.config
+        step = state.step + 1
+        names = self.metric_names()
 
         def transfer_part(s, run_it: bool):
             if not run_it:
@@ -175,13 +189,10 @@ class CIBC:
             s, adversarial = jax.lax.cond(_due(step, c.encoder_adv_every), lambda x: adversary_part(x, True),
                                           lambda x: adversary_part(x, False), s)
             cibc_metrics = {**transfer, **adversarial}
-        base, metrics = self.base.update_at(s.base, batch, k_base, position)  # then critic and actor
-        s = s.replace(base=base)
         adversarial_ran = _due(step, c.encoder_adv_every).astype(jnp.float32)
         transfer_ran = _due(step, c.transfer_every).astype(jnp.float32)
-        counts = {**metrics.get("counts", {}), **{k: adversarial_ran for k in names["adversarial"]},
-                  **{k: transfer_ran for k in names["transfer"]}}
-        return s, {**metrics, **cibc_metrics, "counts": counts}
+        counts = {**{k: adversarial_ran for k in names["adversarial"]}, **{k: transfer_ran for k in names["transfer"]}}
+        return s, {**cibc_metrics, "counts": counts}
 
     def _adversarial_params(self, base_state, w_style) -> dict:
         """What the adversarial step trains: G_f, and W_s with the style branch."""
