@@ -21,6 +21,7 @@ import math
 import os
 import shutil
 import time
+import warnings
 from typing import Any, Iterable
 
 import numpy as np
@@ -38,6 +39,10 @@ class RunDirError(RuntimeError):
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, unreadable or does not match this run (the message names it)."""
+
+
+class UnreadableCheckpoint(CheckpointError):
+    """A checkpoint whose files cannot be read (truncated, missing, garbage): a fallback is tried."""
 
 
 def named(tree: Any) -> tuple[dict, dict]:
@@ -258,31 +263,47 @@ class RunDir:
             shutil.rmtree(old, ignore_errors=True)
         return final
 
-    def restore(self, template: Any, cfg: TrainConfig, warn=print) -> tuple[Any, int]:
+    def restore(self, template: Any, cfg: TrainConfig, warn=print, part: str | None = None,
+                iteration: int | None = None, quarantine: bool = True) -> tuple[Any, int]:
         """The newest readable checkpoint that matches `template` and `cfg`, and its iteration.
 
-        A checkpoint that cannot be read is renamed `*.unreadable` (kept) and the previous
-        one is tried, with a warning naming both. A checkpoint that reads but does not
+        A checkpoint that cannot be read (a data file truncated, missing or garbage; a bad
+        `meta.json`) is skipped for the one before it, with a warning naming both; with
+        `quarantine` it is renamed `*.unreadable` (kept). A checkpoint that reads but does not
         match (missing, extra or reshaped leaves; another config) is an error, not skipped.
+        `part` restores one field of the carry alone (`template` is that field; e.g. "agents":
+        the replay buffers are not read). `iteration` takes that checkpoint only.
         """
         found = self.checkpoints()
         if not found:
             raise CheckpointError(f"no checkpoint in {self.checkpoint_dir}; nothing to resume")
+        if iteration is not None:
+            found = [(i, p) for i, p in found if i == iteration]
+            if not found:
+                raise CheckpointError(f"no checkpoint of iteration {iteration} in {self.checkpoint_dir}")
+        wrapped = template if part is None else {part: template}
         for position in range(len(found) - 1, -1, -1):
-            iteration, path = found[position]
+            it, path = found[position]
             try:
                 meta = self._read_meta(path)
                 metadata = self._read_metadata(path)
-            except CheckpointError as err:
+                if part is not None:  # only the names under `part`, arrays and zero-size leaves alike
+                    metadata = {k: v for k, v in metadata.items() if k.split("/")[0] == part}
+                    meta = {**meta, "empty_leaves": {k: v for k, v in meta.get("empty_leaves", {}).items()
+                                                     if k.split("/")[0] == part}}
+                self._check_matches(path, meta, metadata, wrapped, cfg)
+                restored = self._read_arrays(path, wrapped, partial=part is not None)
+            except UnreadableCheckpoint as err:
                 previous = found[position - 1][1] if position else None
                 moved = f"{path}.unreadable"
-                os.replace(path, moved)
+                if quarantine:
+                    os.replace(path, moved)
+                kept = f" (moved to {moved})" if quarantine else ""
                 if previous is None:
-                    raise CheckpointError(f"{err}; no earlier checkpoint to fall back to (moved to {moved})") from None
-                warn(f"warning: {err}; moved it to {moved} and resuming from {previous}")
+                    raise CheckpointError(f"{err}; no intact checkpoint to fall back to{kept}") from None
+                warn(f"warning: {err}; using {previous} instead{kept}")
                 continue
-            self._check_matches(path, meta, metadata, template, cfg)
-            return self._read_arrays(path, template), iteration
+            return (restored if part is None else restored[part]), it
         raise AssertionError("unreachable")
 
     def _read_meta(self, path: str) -> dict:
@@ -291,7 +312,7 @@ class RunDir:
             with open(file) as f:
                 return json.load(f)
         except (OSError, json.JSONDecodeError) as err:
-            raise CheckpointError(f"checkpoint {path} is unreadable ({file}: {_one_line(err)})") from None
+            raise UnreadableCheckpoint(f"checkpoint {path} is unreadable ({file}: {_one_line(err)})") from None
 
     def _read_metadata(self, path: str) -> dict:
         import orbax.checkpoint as ocp
@@ -301,7 +322,7 @@ class RunDir:
                 tree = ckpt.metadata(path).item_metadata.tree
             return _flat(dict(tree))
         except Exception as err:  # orbax raises many kinds; the user needs one line
-            raise CheckpointError(f"checkpoint {path} is unreadable ({_one_line(err)})") from None
+            raise UnreadableCheckpoint(f"checkpoint {path} is unreadable ({_one_line(err)})") from None
 
     def _check_matches(self, path: str, meta: dict, metadata: dict, template: Any, cfg: TrainConfig) -> None:
         diff = differences(meta.get("config", {}), cfg.to_dict())
@@ -327,16 +348,26 @@ class RunDir:
         if problems:
             raise CheckpointError(f"checkpoint {path} does not match this run: " + "; ".join(problems))
 
-    def _read_arrays(self, path: str, template: Any) -> Any:
+    def _read_arrays(self, path: str, template: Any, partial: bool = False) -> Any:
         import jax
         import orbax.checkpoint as ocp
 
         arrays, _ = named(template)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, arrays)
         try:
-            with _quiet_orbax(), ocp.StandardCheckpointer() as ckpt:
-                restored = ckpt.restore(path, jax.tree.map(ocp.utils.to_shape_dtype_struct, arrays))
+            with _quiet_orbax(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # orbax warns that a partial restore is partial
+                if partial:
+                    with ocp.PyTreeCheckpointer() as ckpt:
+                        restore_args = jax.tree.map(lambda a: ocp.ArrayRestoreArgs(restore_type=np.ndarray,
+                                                                                   dtype=a.dtype), abstract)
+                        restored = ckpt.restore(path, args=ocp.args.PyTreeRestore(
+                            item=abstract, restore_args=restore_args, partial_restore=True))
+                else:
+                    with ocp.StandardCheckpointer() as ckpt:
+                        restored = ckpt.restore(path, abstract)
         except Exception as err:
-            raise CheckpointError(f"checkpoint {path} is unreadable ({_one_line(err)})") from None
+            raise UnreadableCheckpoint(f"checkpoint {path} is unreadable ({_one_line(err)})") from None
         restored = _flat(restored)
         leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
         values = []

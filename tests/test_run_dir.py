@@ -59,7 +59,23 @@ def test_another_config_is_refused_naming_the_field(run):
         run.restore(tree(), other)
 
 
+def _largest_data_file(path):
+    files = [os.path.join(root, n) for root, _, names in os.walk(path) for n in names if n != "meta.json"]
+    return max(files, key=os.path.getsize)
+
+
 def _corrupt(path, how):
+    """garbage/truncate: every file; the others: the largest data file alone (metadata intact)."""
+    if how in ("truncate_largest", "delete_largest", "random_largest"):
+        target = _largest_data_file(path)
+        if how == "truncate_largest":
+            os.truncate(target, os.path.getsize(target) // 2)
+        elif how == "delete_largest":
+            os.remove(target)
+        else:
+            with open(target, "r+b") as f:
+                f.write(np.random.default_rng(0).integers(0, 256, os.path.getsize(target), np.uint8).tobytes())
+        return
     for root, _, files in os.walk(path):
         for name in files:
             full = os.path.join(root, name)
@@ -70,18 +86,75 @@ def _corrupt(path, how):
                 os.truncate(full, 0)
 
 
-@pytest.mark.parametrize("how", ["garbage", "truncate"])
-def test_an_unreadable_newest_checkpoint_falls_back_to_the_previous_one(run, how, capfd):
+def big_tree(scale=1.0):
+    """A tree whose buffers dominate the checkpoint's data files, as a run's replay does."""
+    return {**tree(scale), "buffers": {"frames": (jnp.arange(200_000) % 251).astype(jnp.uint8).reshape(400, 500)
+                                       + jnp.uint8(scale)}}
+
+
+@pytest.mark.parametrize("how", ["garbage", "truncate", "truncate_largest", "delete_largest", "random_largest"])
+def test_an_unreadable_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, how, capfd):
+    run = rd.RunDir(str(tmp_path / "run"))
+    run.create()
+    for it in (1, 2, 3):
+        run.save(big_tree(it), it, {"config": TINY.to_dict()}, keep=2)
     newest = run.checkpoints()[-1][1]
     _corrupt(newest, how)
     warnings = []
-    restored, iteration = run.restore(tree(), TINY, warn=warnings.append)
+    restored, iteration = run.restore(big_tree(), TINY, warn=warnings.append)
     assert iteration == 2
     np.testing.assert_array_equal(restored["agents"]["critic"]["w"], np.arange(6.0).reshape(2, 3) * 2)
+    np.testing.assert_array_equal(restored["buffers"]["frames"], np.asarray(big_tree(2)["buffers"]["frames"]))
     assert len(warnings) == 1 and newest in warnings[0] and "iter_000000002" in warnings[0]
+    assert "\n" not in warnings[0]
     assert os.path.isdir(newest + ".unreadable")  # kept for the user, out of the way
     out, err = capfd.readouterr()
     assert len(err.splitlines()) < 3, err[-2000:]  # no TensorStore wall
+
+
+@pytest.mark.parametrize("intact", [True, False])
+def test_a_corrupt_checkpoint_leaves_no_traceback_on_stderr_at_exit(tmp_path, intact):
+    """In a process of its own, as the CLI runs: one line (the warning, or the error when no
+    checkpoint is intact), no asyncio/TensorStore traceback at exit."""
+    import subprocess
+    import sys
+    script = f"""
+import sys
+sys.path.insert(0, {os.path.dirname(__file__)!r})
+from test_run_dir import big_tree, _corrupt
+from tiny import TINY
+from cibc_jax import run_dir as rd
+r = rd.RunDir({str(tmp_path / "run")!r}); r.create()
+for it in (1, 2):
+    r.save(big_tree(it), it, {{"config": TINY.to_dict()}}, keep=2)
+for _, path in r.checkpoints()[-1 if {intact!r} else 0:]:
+    _corrupt(path, "truncate_largest")
+try:
+    _, it = r.restore(big_tree(), TINY, warn=lambda m: print(m, file=sys.stderr))
+    print("restored", it)
+except rd.CheckpointError as err:
+    print(f"error: {{err}}", file=sys.stderr)
+    sys.exit(2)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    if intact:
+        assert done.returncode == 0 and "restored 1" in done.stdout, done.stderr[-3000:]
+        assert len(lines) == 1 and lines[0].startswith("warning: checkpoint"), done.stderr[-3000:]
+    else:
+        assert done.returncode == 2, done.stderr[-3000:]
+        assert len(lines) == 2 and lines[0].startswith("warning: checkpoint"), done.stderr[-3000:]
+        assert lines[1].startswith("error: checkpoint") and "no intact checkpoint" in lines[1]
+
+
+def test_the_agents_alone_restore_from_a_checkpoint(run):
+    agents, iteration = run.restore(tree()["agents"], TINY, part="agents", quarantine=False)
+    assert iteration == 3 and set(agents) == {"critic", "step"}
+    np.testing.assert_array_equal(agents["critic"]["w"], np.arange(6.0).reshape(2, 3) * 3)
+    older, iteration = run.restore(tree()["agents"], TINY, part="agents", iteration=2)
+    assert iteration == 2 and float(older["critic"]["w"][0, 1]) == 2.0
+    with pytest.raises(rd.CheckpointError, match="no checkpoint of iteration 1"):
+        run.restore(tree()["agents"], TINY, part="agents", iteration=1)
 
 
 def test_no_readable_checkpoint_is_one_line(tmp_path):
@@ -89,7 +162,7 @@ def test_no_readable_checkpoint_is_one_line(tmp_path):
     r.create()
     r.save(tree(), 5, {"config": TINY.to_dict()}, keep=2)
     _corrupt(r.checkpoints()[-1][1], "garbage")
-    with pytest.raises(rd.CheckpointError, match="unreadable.*no earlier checkpoint") as err:
+    with pytest.raises(rd.CheckpointError, match="unreadable.*no intact checkpoint") as err:
         r.restore(tree(), TINY)
     assert "\n" not in str(err.value)
     with pytest.raises(rd.CheckpointError, match="no checkpoint in"):
