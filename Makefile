@@ -1,5 +1,9 @@
 # cibc_jax — common tasks. `make help` lists them.
-PYTHON ?= python3
+# Python 3.12 where one is found (the GPU image's; jax 0.11 needs it), else python3.
+PYTHON ?= $(shell for p in python3.12 $$(ls -d $${PYENV_ROOT:-$$HOME/.pyenv}/versions/3.12*/bin/python3 2>/dev/null) python3; do \
+            $$p -c 'import sys; sys.exit(sys.version_info[:2] < (3, 11))' 2>/dev/null && { echo $$p; break; }; done)
+# The pins for that Python: constraints.txt (3.12: jax 0.11.2, as on the GPU) or constraints-py311.txt.
+CONSTRAINTS ?= $(shell $(PYTHON) -c 'import sys; print("constraints.txt" if sys.version_info >= (3, 12) else "constraints-py311.txt")')
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
@@ -9,19 +13,21 @@ ARGS   ?=
 WORKERS ?= 2
 PYTEST  = $(PY) -m pytest -q -n $(WORKERS) --dist loadfile tests
 
-.PHONY: help setup test test-fast train bench bench-env bench-update bench-seeds bench-train clean
+.PHONY: help setup test test-fast train evaluate bench bench-env bench-update bench-seeds bench-train clean
 
 help:
 	@echo "make setup              create $(VENV) and install cibc_jax[dev] (pinned by constraints.txt)"
 	@echo "make train TASK=walker_walk [ARGS='--frames 100000 --seeds 3']   train; --help lists every flag"
+	@echo "make evaluate RUN=runs/NAME [ARGS='--video']   deterministic episodes from the newest checkpoint"
 	@echo "make test               the whole test suite (what CI runs; ~17.5 min on 2 CPU cores, cold)"
 	@echo "make test-fast          the tests under ~10 s each (~2.5 min on 2 CPU cores, cold)"
 	@echo "make bench              env, update, seed-loop and training benchmarks; JSON in bench_results/"
 
-$(STAMP): pyproject.toml constraints.txt
+$(STAMP): pyproject.toml constraints.txt constraints-py311.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	$(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[dev]'
+	@$(PY) -c 'import sys, jax; print("installed: Python", sys.version.split()[0], "jax", jax.__version__)'
 	@touch $(STAMP)
 
 setup: $(STAMP)
@@ -35,6 +41,11 @@ test-fast: $(STAMP)
 
 train: $(STAMP)
 	$(PY) -m cibc_jax.train --task $(TASK) $(ARGS)
+
+# make evaluate RUN=runs/walker_walk [ARGS='--episodes 10 --video --video-size 256']
+evaluate: $(STAMP)
+	@test -n "$(RUN)" || { echo "error: name the run: make evaluate RUN=runs/NAME"; exit 2; }
+	$(PY) -m cibc_jax.evaluate $(RUN) $(ARGS)
 
 bench: bench-env bench-update bench-seeds bench-train
 

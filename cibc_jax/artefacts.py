@@ -9,6 +9,8 @@ import numpy as np
 from cibc_jax import run_dir as rd
 
 CI_METHOD = "Student t"
+# Every DMC task's return lies here: rewards in [0, 1] per control step, 1000 control steps.
+RETURN_RANGE = (0.0, 1000.0)
 
 
 def mean_and_ci(returns: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
@@ -51,8 +53,11 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
             continue
         mean, ci = mean_and_ci(returns)
         label = labels[i] if labels else os.path.basename(os.path.normpath(run))
-        ax.plot(frames, mean, label=f"{label} ({returns.shape[1]} seeds)")
-        ax.fill_between(frames, mean - ci, mean + ci, alpha=0.25)
+        low, high = np.clip(mean - ci, *RETURN_RANGE), np.clip(mean + ci, *RETURN_RANGE)  # returns cannot leave it
+        line, = ax.plot(frames, mean, label=f"{label} ({returns.shape[1]} seeds)", marker="o" if len(frames) == 1 else None)
+        if len(frames) == 1:  # one evaluation: a marker, and the interval as an error bar
+            ax.errorbar(frames, mean, yerr=[mean - low, high - mean], color=line.get_color(), capsize=3)
+        ax.fill_between(frames, low, high, alpha=0.25, color=line.get_color())
         seed_counts.add(returns.shape[1])
     for label, value in (references or {}).items():
         ax.axhline(value, linestyle="--", color="gray", linewidth=1)
@@ -105,7 +110,9 @@ def transfer_grid(path: str, observations: np.ndarray, columns: dict[str, np.nda
             axes[i, j].set_yticks([])
             if i == 0:
                 axes[i, j].set_title(names[j], fontsize=8)
-    fig.suptitle("row i restyled / re-contented from row B-1-i", fontsize=8)
+    fig.suptitle("style transfer (SR): row i's content with per-channel statistics (colour, contrast) halfway to "
+                 "row B-1-i's;\ncontent transfer (CR): row B-1-i's content with row i's statistics "
+                 "(both through the transfer networks being trained)", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -19,7 +19,7 @@ from cibc_jax import run_dir as rd
 from cibc_jax.config import AGENT_CONFIGS, CIBCConfig, ConfigError, TrainConfig, differences
 from cibc_jax.defaults import defaults_for
 
-_RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16")
+_RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16", "list_tasks", "tensorboard")
 _CHOICE_FLAGS = ("agent", "cibc")
 
 
@@ -81,8 +81,15 @@ def _add_fields(group, klass, skip=(), shared_with: dict | None = None) -> None:
         group.add_argument(_flag(field.name), **kwargs)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Bad flags give one `error:` line and a pointer to --help (not argparse's usage block)."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="python -m cibc_jax.train", argument_default=argparse.SUPPRESS,
         description="Train CIBC on a DeepMind Control task from pixels, entirely on the accelerator.",
         epilog="A new run starts from its agent's reference settings for its task (cibc_jax/defaults.py: for "
@@ -97,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--progress", action=argparse.BooleanOptionalAction, help="progress bar (default: on)")
     run.add_argument("--size", type=int, help="image height and width (sets --height and --width)")
     run.add_argument("--bf16", action="store_true", help="same as --compute-dtype bfloat16")
+    run.add_argument("--list-tasks", action="store_true", help="list the tasks and their action repeats, and exit")
+    run.add_argument("--tensorboard", action=argparse.BooleanOptionalAction,
+                     help="TensorBoard events in RUN/tb/ beside metrics.jsonl (default: on)")
     _add_fields(p.add_argument_group("training (TrainConfig)"), TrainConfig)
     agents = p.add_argument_group("agent")
     agents.add_argument("--agent", choices=list(AGENT_CONFIGS),
@@ -112,6 +122,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fields(p.add_argument_group("CIBC (CIBCConfig): the transfer networks and the adversarial encoder loss"),
                 CIBCConfig)
     return p
+
+
+def python_command() -> str:
+    """This interpreter as a command to print (the venv's python, relative where it is below here)."""
+    relative = os.path.relpath(sys.executable)
+    return relative if not relative.startswith("..") else sys.executable
+
+
+def tasks_table() -> str:
+    """The tasks with their default action repeats (`--list-tasks`)."""
+    from cibc_jax.envs.tasks import REGISTRY
+    lines = [f"{'task':26s} action repeat"]
+    lines += [f"{name:26s} {make().action_repeat}" for name, make in REGISTRY.items()]
+    return "\n".join(lines)
 
 
 def config_from_flags(given: dict, base: TrainConfig | None = None) -> TrainConfig:
@@ -152,29 +176,41 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     args = vars(parser.parse_args(argv))
+    if args.get("list_tasks"):
+        print(tasks_table())
+        return 0
     try:
         if "resume" in args:
             out = args["resume"]
+            if "out" in args:
+                raise ConfigError(f"--out does not go with --resume: a resumed run stays in its directory ({out})")
             saved = rd.RunDir(out).read_config()
             cfg = config_from_flags(args, base=saved)
             diff = differences(saved, cfg)
-            if diff:
+            if diff and not runner.extends(saved, cfg):
                 raise ConfigError(f"--resume keeps the run's config ({out}/{rd.CONFIG}); these flags change it: "
-                                  + "; ".join(diff))
+                                  + "; ".join(diff) + " (only a larger --frames extends a run)")
+            if not diff and runner.is_complete(cfg, out):
+                print(f"run {out} is already complete ({cfg.frames} frames); extend it with --resume {out} "
+                      f"--frames N (N > {cfg.frames})")
+                return 0
         else:
+            if "out" in args and not str(args["out"]).strip():
+                raise ConfigError("--out is empty; name a run directory (default: runs/TASK)")
             cfg = config_from_flags(args)
             out = args.get("out") or os.path.join("runs", cfg.task)
         result = runner.train(cfg, out, resume="resume" in args, progress=args.get("progress", True),
-                              devices=args.get("devices", "all"), overwrite=args.get("overwrite", False))
-    except (ConfigError, rd.RunDirError) as err:
+                              devices=args.get("devices", "all"), overwrite=args.get("overwrite", False),
+                              tensorboard=args.get("tensorboard", True))
+    except (ConfigError, rd.RunDirError, rd.CheckpointError) as err:  # nothing usable to run from
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except (rd.CheckpointError, runner.TrainingError) as err:
+    except runner.TrainingError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     except stopping.StopNow as stop:
         print(f"stopped at once by {stop}; the newest checkpoint (if any) is kept: continue with "
-              f"python -m cibc_jax.train --resume {out}", file=sys.stderr)
+              f"{python_command()} -m cibc_jax.train --resume {out}", file=sys.stderr)
         # Leave without interpreter teardown: a compile or chunk may still run in another thread,
         # and tearing XLA down under it aborts the process.
         sys.stdout.flush()
@@ -183,7 +219,7 @@ def main(argv=None) -> int:
     if result.stopped:
         if result.checkpoint:
             print(f"stopped by {result.stopped} at frame {result.frames}; checkpoint {result.checkpoint}; continue "
-                  f"with: python -m cibc_jax.train --resume {result.out}", file=sys.stderr)
+                  f"with: {python_command()} -m cibc_jax.train --resume {result.out}", file=sys.stderr)
         else:
             print(f"stopped by {result.stopped} before the first chunk; nothing to resume: run the same command "
                   f"again to start (the directory {result.out} holds no checkpoint)", file=sys.stderr)

@@ -185,18 +185,20 @@ class CIBCConfig:
                              "its content, CR) and its losses (off: the paper's Fig. 4 ablation)")
     transfer_channels: int = _f(32, "conv channels of G_fs / G_fc (our reading, docs/DESIGN.md)")
     transfer_layers: int = _f(3, "3x3 SAME conv layers of G_fs / G_fc")
-    style_lr: float = _f(1e-3, "lambda_s, the gradient-ascent step size of the style transfer net G_fs")
-    content_lr: float = _f(1e-3, "lambda_c, the gradient-descent step size of the content transfer net G_fc")
-    transfer_every: int = _f(100, "T_s, updates between transfer-net steps (the paper found 100 works)")
-    encoder_adv_every: int = _f(100, "T_e, updates between the encoder's adversarial steps (our default: with "
-                                     "the transfer step)")
+    style_lr: float = _f(1e-3, "Adam step of the style transfer network G_fs, which climbs the style InfoNCE (the paper's lambda_s)")
+    content_lr: float = _f(1e-3, "Adam step of the content transfer network G_fc, which descends the content InfoNCE (lambda_c)")
+    transfer_every: int = _f(100, "updates between the transfer networks' steps (the paper's T_s; it found 100 works)")
+    encoder_adv_every: int = _f(100, "updates between the encoder's adversarial steps (T_e; by default together "
+                                     "with the transfer networks' steps)")
     adversary_lr: float = _f(1e-3, "lambda_f, the Adam step of the encoder's (and W_s's) adversarial step, "
                                    "its own optimiser (the base encoder's 1e-3)")
-    adv_style_weight: float = _f(0.1, "lambda_1, weight of the encoder's style adversarial loss (SagNet)")
-    adv_content_weight: float = _f(0.1, "lambda_2, weight of the encoder's content adversarial loss")
-    style_alpha: float | Literal["uniform"] = _f("uniform", "SR's mixing weight alpha: SagNet samples U(0, 1) "
-                                                            "per sample")
-    norm_eps: float = _f(1e-5, "epsilon inside the sqrt of SR/CR's std (eqs. 2-6, 10)")
+    adv_style_weight: float = _f(0.1, "weight of the style term in the encoder's adversarial loss: how hard the encoder learns to match an "
+                                     "image with its re-styled copies (the paper's lambda_1; SagNet's 0.1)")
+    adv_content_weight: float = _f(0.1, "weight of the content term in the encoder's adversarial loss: how hard it learns not to tell "
+                                       "content-swapped images apart (lambda_2)")
+    style_alpha: float | Literal["uniform"] = _f("uniform", "style randomisation's (SR) mixing weight alpha "
+                                                            "between an image's own statistics and another's: 'uniform' draws U(0, 1) per sample (SagNet)")
+    norm_eps: float = _f(1e-5, "epsilon inside the sqrt of the per-channel std that style and content randomisation (SR, CR) use")
 
     def __post_init__(self):
         _at_least(self, 1, "transfer_channels", "transfer_layers", "transfer_every", "encoder_adv_every")

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cibc_jax import artefacts, envs, loop, replay, seeds, stopping
+from cibc_jax import tensorboard as tb
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import check_agent, make_agent
 from cibc_jax.config import ConfigError, TrainConfig
@@ -130,6 +131,44 @@ def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
+# Where no accelerator is found and the projection exceeds this, the run names CPU-sized flags.
+CPU_HOURS_WARNING = 3
+CPU_SIZED_FLAGS = ("--task cartpole_balance --action-repeat 8 --size 32 --frames 20000 --batch-size 32 "
+                   "--hidden-dim 128 --conv-impl patches")
+
+
+def extends(saved: TrainConfig, cfg: TrainConfig) -> bool:
+    """`cfg` is `saved` with more frames and nothing else changed (`--resume RUN --frames N`)."""
+    return cfg.frames > saved.frames and dataclasses.replace(saved, frames=cfg.frames) == cfg
+
+
+def check_extension(saved: TrainConfig, cfg: TrainConfig, env: envs.Env) -> None:
+    """The longer run must keep the shorter one's evaluations (the same points, then more) and its
+    evaluation cohorts; ConfigError saying why not otherwise."""
+    old, new = make_schedule(saved), make_schedule(cfg)
+    if new.eval_iterations[:len(old.eval_iterations)] != old.eval_iterations:
+        raise ConfigError(f"cannot extend to {cfg.frames} frames: the run's last evaluation ({saved.frames} frames) "
+                          f"is not on the --eval-every {cfg.eval_every} grid of the longer run")
+    if loop.cohorts_needed(old.eval_iterations, env.max_agent_steps) != loop.cohorts_needed(
+            new.eval_iterations, env.max_agent_steps):
+        raise ConfigError(f"cannot extend to {cfg.frames} frames: the longer run needs another number of "
+                          "evaluation env groups")
+
+
+def is_complete(cfg: TrainConfig, out: str) -> bool:
+    """Whether the run in `out` has logged its final evaluation (read from its rows, nothing built)."""
+    final = make_schedule(cfg).frames(make_schedule(cfg).total_iterations)
+    return any(r.get("frames") == final for r in rd.read_rows(out, "eval")) if os.path.isdir(out) else False
+
+
+def _extended_carry(carry: loop.Carry, n_evals: int) -> loop.Carry:
+    """A shorter run's carry for a longer run: its per-evaluation results padded with evaluations to come."""
+    pad = n_evals - carry.evals.results.shape[1]
+    evals = carry.evals.replace(results=np.pad(np.asarray(carry.evals.results), ((0, 0), (0, pad))),
+                                done=np.pad(np.asarray(carry.evals.done), ((0, 0), (0, pad))))
+    return carry.replace(evals=evals)
+
+
 def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite: bool = False):
     """Everything that can fail before the run directory is touched: devices, env, memory, directory."""
     check_agent(agent)
@@ -139,7 +178,11 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
     if resume and overwrite:
         raise ConfigError("--resume and --overwrite exclude each other")
     if resume:
-        run.check_config(cfg)
+        saved = run.read_config()
+        if not extends(saved, cfg):
+            run.check_config(cfg)
+        else:
+            check_extension(saved, cfg, envs.make(cfg.task, **cfg.env_kwargs()))
     elif run.started() and not overwrite:
         raise rd.RunDirError(f"run directory {out} holds a run; pass --resume {out} or --overwrite")
     schedule = make_schedule(cfg)
@@ -150,13 +193,14 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
 
 def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progress: bool = True,
           devices: str | int = "all", stop_after_iterations: int | None = None, overwrite: bool = False,
-          say: Callable[[str], None] = _say) -> TrainResult:
+          say: Callable[[str], None] = _say, tensorboard: bool = True) -> TrainResult:
     """Train (or continue) the run in `out`; returns what this call logged and where it stopped.
 
     Seeds are sharded over `devices` ('all' or a count; multi-host: call
     `jax.distributed.initialize()` first and every process runs this same function).
     `stop_after_iterations` ends the call (with a checkpoint) after that many iterations.
     `overwrite` replaces a run already in `out` (only once everything else has checked out).
+    `tensorboard` also writes TensorBoard events under `out/tb/` (where tensorboardX is installed).
     Raises ConfigError, RunDirError, CheckpointError or TrainingError with a one-line
     message; nothing is written before the config, devices, memory and directory check out.
     """
@@ -168,15 +212,25 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
         shutil.rmtree(run.path)
     run.lock()
     try:
-        return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say)
+        return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
+                             tensorboard)
     finally:
         run.unlock()
 
 
-def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say):
-    with stopping.StopRequests() as stop:
-        return _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress,
-                                        stop_after_iterations, say, stop)
+def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say, tensorboard):
+    events = None
+    if tensorboard and tb.available():
+        events = tb.EventWriter(run.path, cfg.seeds)
+    elif tensorboard:
+        say("note: tensorboardX is not installed: no TensorBoard events (metrics.jsonl has every row)")
+    try:
+        with stopping.StopRequests() as stop:
+            return _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress,
+                                            stop_after_iterations, say, stop, events)
+    finally:
+        if events is not None:
+            events.close()
 
 
 def _layout(cfg: TrainConfig, schedule: Schedule, env: envs.Env) -> loop.Layout:
@@ -189,7 +243,7 @@ def _layout(cfg: TrainConfig, schedule: Schedule, env: envs.Env) -> loop.Layout:
 
 
 def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
-                             stop):
+                             stop, events=None):
     for note in schedule.notes:
         say(f"note: {note}")
     if not resume or not os.path.isfile(run.file(rd.CONFIG)):
@@ -199,11 +253,22 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     if not accelerator:
         say("note: no accelerator found, running on CPU; this is slow (shorten the run with --frames)")
     say("building the agents, replay buffers and envs...")
-    carry = stopping.in_thread(loop.init_carry, agent, env, layout, cfg.replay_capacity, cfg.seed)
+    saved = run.read_config() if resume and os.path.isfile(run.file(rd.CONFIG)) else cfg
+    extending = saved != cfg and run.started()
+    if saved != cfg and not extending:
+        run.write_config(cfg)  # nothing to continue from: the longer run starts afresh
+    built = (saved, _layout(saved, make_schedule(saved), env)) if extending else (cfg, layout)
+    carry = stopping.in_thread(loop.init_carry, agent, env, built[1], cfg.replay_capacity, cfg.seed)
     checkpoint = None
     if run.started() and resume:
-        carry, iteration = run.restore(carry, cfg, warn=say)
+        carry, iteration = run.restore(carry, built[0], warn=say)
         checkpoint = run.checkpoints()[-1][1]
+        if extending:  # the longer run continues from here; its checkpoints and config say so from now on
+            carry = _extended_carry(carry, len(schedule.eval_iterations))
+            checkpoint = run.save(carry, iteration, {"config": cfg.to_dict(), "frames": schedule.frames(iteration)},
+                                  cfg.keep_checkpoints)
+            run.write_config(cfg)
+            say(f"extending {run.path} from {saved.frames} to {cfg.frames} frames")
         dropped = run.drop_rows_after(iteration)
         say(f"resuming {run.path} at frame {schedule.frames(iteration)} (checkpoint {checkpoint})"
             + (f"; {dropped} row(s) logged after it moved to {rd.DROPPED}" if dropped else ""))
@@ -265,6 +330,9 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                     remaining = (schedule.total_iterations - iteration) * estimate
                     say(f"note: {n * schedule.frames_per_iteration / seconds:.0f} frames/s per seed; projected "
                         f"{remaining / 60:.1f} more minutes to {schedule.frames(schedule.total_iterations)} frames")
+                    if not accelerator and remaining > CPU_HOURS_WARNING * 3600:
+                        say(f"note: that is {remaining / 3600:.0f} hours on this CPU. A CPU-sized run that finishes "
+                            f"in minutes: {CPU_SIZED_FLAGS} (README: 'How long things take')")
                     projected = True
 
             new_rows = []
@@ -277,6 +345,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                                      "eval_return": _jsonable(results[:, index])})
                     logged.add(int(index))
                     last_eval = float(np.nanmean(results[:, index]))
+                    if events is not None and int(np.asarray(_to_host(carry.evals.video_index))[0]) == int(index):
+                        events.episode(np.asarray(_to_host(carry.evals.video))[0], schedule.frames(at))
             if training and iteration in schedule.eval_iterations:
                 stats = _to_host(carry.stats)
                 now = time.perf_counter()
@@ -288,6 +358,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                 carry = reset_stats(carry)
                 interval_start, interval_iteration = now, iteration
             run.append_rows(new_rows)
+            if events is not None:
+                events.rows(new_rows)
             rows += new_rows
             if any(r["kind"] == "eval" for r in new_rows):
                 artefacts.learning_curve(run.path)
@@ -305,6 +377,10 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     complete = iteration == schedule.total_iterations and not loop.evaluations_in_flight(carry)
     if complete:
         _final_artefacts(cfg, agent, env, carry, run)
+        if events is not None and os.path.isfile(run.file(rd.TRANSFER)):
+            from PIL import Image
+            events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
+                         schedule.frames(iteration))
     return TrainResult(out=run.path, rows=rows, stopped=stop.name, complete=complete,
                        frames=schedule.frames(iteration), checkpoint=checkpoint)
 

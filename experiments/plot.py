@@ -18,6 +18,8 @@ def main(argv=None) -> int:
     p.add_argument("--labels", nargs="*", default=None)
     p.add_argument("--title", default="")
     p.add_argument("--out", default="runs.png")
+    p.add_argument("--mixed-tasks", action="store_true",
+                   help="overlay runs of different tasks (each label then names its task)")
     args = p.parse_args(argv)
     if args.labels and len(args.labels) != len(args.runs):
         p.error(f"{len(args.labels)} labels for {len(args.runs)} runs")
@@ -26,7 +28,17 @@ def main(argv=None) -> int:
         p.error(f"no {rd.METRICS} in: {', '.join(missing)}")
     if all(len(rd.eval_curve(r)[0]) == 0 for r in args.runs):
         p.error("none of the runs has an evaluation yet")
-    skipped = artefacts.plot_runs(args.runs, args.out, args.labels, args.title)
+    tasks = [rd.read_config_json(r).get("task", "?") for r in args.runs]
+    labels = args.labels or [os.path.basename(os.path.normpath(r)) for r in args.runs]
+    if len(set(tasks)) > 1:
+        if not args.mixed_tasks:
+            by_task = {t: [r for r, rt in zip(args.runs, tasks) if rt == t] for t in dict.fromkeys(tasks)}
+            p.error("the runs are of different tasks (" + "; ".join(f"{t}: {', '.join(rs)}" for t, rs in by_task.items())
+                    + "); pass --mixed-tasks to overlay them anyway")
+        labels = [f"{label} [{task}]" for label, task in zip(labels, tasks)]
+    elif not args.title:
+        args.title = tasks[0]
+    skipped = artefacts.plot_runs(args.runs, args.out, labels, args.title)
     for run in skipped:
         print(f"left out (no evaluation yet): {run}", file=sys.stderr)
     print(f"wrote {args.out}")

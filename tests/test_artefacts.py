@@ -25,10 +25,10 @@ def test_mean_and_student_t_interval_by_hand():
     np.testing.assert_allclose(half, [12.706205 * np.sqrt(2) / np.sqrt(2)], rtol=1e-6)
 
 
-def _run(path, evals):
+def _run(path, evals, task="walker_walk"):
     os.makedirs(path, exist_ok=True)
     with open(os.path.join(path, rd.CONFIG), "w") as f:
-        json.dump({"task": "walker_walk", "seeds": 3, "num_envs": 1}, f)
+        json.dump({"task": task, "seeds": 3, "num_envs": 1}, f)
     with open(os.path.join(path, rd.METRICS), "w") as f:
         for frames, returns in evals:
             f.write(json.dumps({"kind": "eval", "frames": frames, "eval_return": returns}) + "\n")
@@ -61,3 +61,45 @@ def test_transfer_grid_has_a_column_per_image_kind(tmp_path):
     path = str(tmp_path / "t.png")
     artefacts.transfer_grid(path, obs, columns)
     assert Image.open(path).size[0] > 3 * 16
+
+
+def _axes_of(monkeypatch):
+    """Capture the matplotlib axes plot_runs draws on."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    drawn = []
+    real = plt.subplots
+
+    def spy(*a, **k):
+        fig, ax = real(*a, **k)
+        drawn.append(ax)
+        return fig, ax
+    monkeypatch.setattr(plt, "subplots", spy)
+    return drawn
+
+
+def test_a_one_evaluation_curve_draws_a_marker_and_the_band_stays_in_the_return_range(tmp_path, monkeypatch):
+    drawn = _axes_of(monkeypatch)
+    one = _run(str(tmp_path / "one"), [(1000, [5.0, 400.0, 995.0])])
+    artefacts.plot_runs([one], str(tmp_path / "one.png"))
+    ax = drawn[-1]
+    assert ax.lines[0].get_marker() == "o" and len(ax.lines[0].get_xdata()) == 1
+    low = _run(str(tmp_path / "low"), [(1000, [0.0, 10.0, 900.0]), (2000, [1.0, 5.0, 999.0])])
+    artefacts.plot_runs([low], str(tmp_path / "low.png"))
+    band = drawn[-1].collections[0].get_paths()[0].vertices[:, 1]
+    # unclipped the 95% band would reach about -1100 and +1700
+    assert band.min() >= 0.0 and band.max() <= 1000.0
+
+
+def test_plot_refuses_runs_of_different_tasks_unless_asked(tmp_path):
+    a = _run(str(tmp_path / "a"), [(1000, [1.0, 2.0, 3.0])])
+    b = _run(str(tmp_path / "b"), [(1000, [1.0, 2.0, 3.0])], task="cheetah_run")
+    script = os.path.join(HERE, "..", "experiments", "plot.py")
+    out = str(tmp_path / "x.png")
+    refused = subprocess.run([sys.executable, script, a, b, "--out", out], capture_output=True, text=True)
+    assert refused.returncode == 2 and "different tasks" in refused.stderr and "--mixed-tasks" in refused.stderr
+    assert not os.path.exists(out)
+    mixed = subprocess.run([sys.executable, script, a, b, "--out", out, "--mixed-tasks"], capture_output=True,
+                           text=True)
+    assert mixed.returncode == 0 and os.path.exists(out), mixed.stderr

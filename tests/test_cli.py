@@ -89,6 +89,8 @@ def test_each_agent_starts_from_its_references_settings():
     (["--no-style", "--no-content"], "for the base agent alone use --no-cibc"),
     (["--agent", "ppo"], "invalid choice: 'ppo'"),
     (["--agent", "drqv2", "--critic-lr", "1e-3"], "--critic-lr does not apply to --agent drqv2"),
+    (["--resume", "runs/nowhere"], "--out does not go with --resume"),
+    (["--frames", "lots"], "argument --frames: invalid int value: 'lots'"),
     (["--agent", "sac", "--std-clip", "0.2"], "--std-clip does not apply to --agent sac"),
     (["--agent", "drqv2", "--transfer-every", "5"], "--transfer-every is a CIBC option, and CIBC is off"),
     (["--agent", "curl", "--size", "80"], "height must be >= 84"),
@@ -103,6 +105,24 @@ def test_bad_input_is_one_clear_line_and_writes_nothing(argv, message, tmp_path,
     assert message in stderr and "Traceback" not in stderr
     assert [line for line in stderr.splitlines() if line.startswith(("error:", "usage:"))][-1].count("error") <= 1
     assert not out.exists()
+
+
+def test_type_errors_and_an_empty_out_are_one_line(capsys):
+    for argv, message in ((["--frames", "lots"], "invalid int value"), (["--out", ""], "--out is empty"),
+                          (["--agent", "ppo"], "invalid choice")):
+        with pytest.raises(SystemExit) as err:
+            sys.exit(cli.main(argv + ["--no-progress"]))
+        assert err.value.code == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
+        assert "--help" in lines[0] or message == "--out is empty"  # argparse's own errors point at --help
+
+
+def test_list_tasks(capsys):
+    assert cli.main(["--list-tasks"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert len(table) == 1 + 19 and table[2].split() == ["walker_walk", "2"]
+    assert any(line.split() == ["cartpole_swingup", "8"] for line in table)
 
 
 def test_unusable_out_is_refused(tmp_path, capsys):

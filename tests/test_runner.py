@@ -219,3 +219,78 @@ def test_nan_stops_training_naming_where():
         runner.check_finite(nan, None)
     with pytest.raises(runner.TrainingError, match=r"physics state of seed\(s\) \[0\]; the newest checkpoint is c"):
         runner.check_finite(_stats(physics_finite=np.array([False, True])), "c")
+
+
+def test_evaluate_from_a_checkpoint_reads_the_agents_and_writes_returns_and_a_video(full_run, capsys):
+    """`python -m cibc_jax.evaluate RUN`: the newest checkpoint, deterministic episodes per seed, the
+    same returns twice, an older checkpoint by its frames, a larger video; bad input is one line."""
+    from cibc_jax import evaluate
+    out, _ = full_run
+    assert evaluate.main([out, "--episodes", "2", "--video", "--video-size", "48"]) == 0
+    printed = capsys.readouterr().out
+    assert "seed 1: mean return" in printed and "eval_2048.json" in printed
+    record = json.load(open(os.path.join(out, "eval_2048.json")))
+    assert record["frames"] == 2048 and record["episodes"] == 2 and len(record["returns"]) == TINY.seeds
+    assert all(0 <= r <= 1000 for seed in record["returns"] for r in seed)
+    gif = Image.open(os.path.join(out, "eval_2048.gif"))
+    assert gif.size == (48, 48) and gif.n_frames > 10  # (the gif merges repeated frames)
+    again = evaluate.evaluate(out, episodes=2, say=lambda _: None)
+    assert again["returns"] == record["returns"]  # deterministic: same policy, same episode keys
+    older = evaluate.evaluate(out, frames=1536, episodes=2, say=lambda _: None)
+    assert older["frames"] == 1536 and older["iteration"] == 96
+    assert evaluate.main([out, "--frames", "100"]) == 2
+    err = capsys.readouterr().err
+    assert "no checkpoint at 100 frames" in err and "1536, 2048" in err and "Traceback" not in err
+    assert evaluate.main([os.path.dirname(out), "--episodes", "2"]) == 2
+    assert "no config.json" in capsys.readouterr().err
+
+
+def test_a_finished_run_extends_with_more_frames_and_says_when_it_is_complete(full_run, tmp_path, capsys):
+    """`--resume RUN --frames N` (N larger): the rows so far stay, training continues to N, the
+    config records N; a finished run with nothing to extend says so before building anything."""
+    from cibc_jax import cli
+    out, first = full_run
+    copy = str(tmp_path / "extended")
+    shutil.copytree(out, copy)
+    assert cli.main(["--resume", copy, "--no-progress"]) == 0
+    assert "already complete (2048 frames)" in capsys.readouterr().out
+    before = as_logged(rd.read_rows(copy))
+    longer = dataclasses.replace(TINY, frames=3072)
+    result = runner.train(longer, copy, resume=True, progress=False, say=lambda _: None)
+    assert result.complete and result.frames == 3072
+    rows = as_logged(rd.read_rows(copy))
+    assert [r for r in rows if r["frames"] <= 2048] == before
+    assert [r["frames"] for r in rows if r["kind"] == "eval"] == [0, 1024, 2048, 3072]
+    assert rd.RunDir(copy).read_config().frames == 3072
+    assert rd.RunDir(copy).checkpoints()[-1][0] == 192
+    assert cli.main(["--resume", copy, "--frames", "4096", "--batch-size", "16", "--no-progress"]) == 2
+    assert "only a larger --frames extends a run" in capsys.readouterr().err
+
+
+def _events(directory):
+    """(tag, step, kind) of every summary value in a directory's TensorBoard event files."""
+    import struct
+    from tensorboardX.proto import event_pb2
+    out = []
+    for name in sorted(os.listdir(directory)):
+        data = open(os.path.join(directory, name), "rb").read()
+        at = 0
+        while at < len(data):  # TFRecord: length (8), its crc (4), the record, its crc (4)
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            event = event_pb2.Event.FromString(data[at + 12:at + 12 + length])
+            at += 16 + length
+            for value in event.summary.value:
+                out.append((value.tag, event.step, value.WhichOneof("value")))
+    return out
+
+
+def test_tensorboard_events_hold_each_seeds_scalars_and_the_pictures(full_run):
+    out, result = full_run
+    seed0, seed1 = (_events(os.path.join(out, "tb", f"seed_{s}")) for s in (0, 1))
+    evals = sorted(step for tag, step, _ in seed1 if tag == "eval/return")
+    assert evals == [0, 1024, 2048]
+    assert {step for tag, step, _ in seed0 if tag == "train/critic_loss"} == {1024, 2048}
+    rows = [r for r in result.rows if r["kind"] == "eval"]
+    assert len(rows) == 3
+    kinds = {tag: kind for tag, _, kind in seed0}
+    assert kinds["eval/episode"] == "image" and kinds["transfer"] == "image" and kinds["eval/return"] == "simple_value"

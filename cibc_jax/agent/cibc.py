@@ -266,8 +266,8 @@ def _display(x: jax.Array) -> jax.Array:
 def transfer_images(agent: CIBC, state: CIBCState, obs: jax.Array) -> dict[str, jax.Array]:
     """What the transfer networks make of `obs` (B, H, W, C) uint8, each row restyled by another row.
 
-    `style (SR)`: SR(G_fs(x_i), G_fs(x_{B-1-i})) at alpha = 0.5 (eqs. 2-6): row i's content with
-    statistics halfway to row B-1-i's; `content (CR)`: CR(G_fc(x_i), G_fc(x_{B-1-i})) (eq. 10): row
+    `style transfer (SR)`: SR(G_fs(x_i), G_fs(x_{B-1-i})) at alpha = 0.5 (eqs. 2-6): row i's content with
+    statistics halfway to row B-1-i's; `content transfer (CR)`: CR(G_fc(x_i), G_fc(x_{B-1-i})) (eq. 10): row
     B-1-i's content with row i's statistics. Newest frame, display-scaled.
     """
     p, eps = agent.parts, agent.config.norm_eps
@@ -275,8 +275,8 @@ def transfer_images(agent: CIBC, state: CIBCState, obs: jax.Array) -> dict[str, 
     out = {}
     if state.style is not None:
         y = p.transfer.apply({"params": state.style["net"]}, images)
-        out["style (SR)"] = _display(style_randomize(y, y[::-1], 0.5, eps))
+        out["style transfer (SR)"] = _display(style_randomize(y, y[::-1], 0.5, eps))
     if state.content is not None:
         y = p.transfer.apply({"params": state.content["net"]}, images)
-        out["content (CR)"] = _display(content_randomize(y, y[::-1], eps))
+        out["content transfer (CR)"] = _display(content_randomize(y, y[::-1], eps))
     return out
