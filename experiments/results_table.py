@@ -38,23 +38,23 @@ PUBLISHED = {
     ("walker_walk", 100_000): {"CURL": (403, 24), "SAC+AE": (394, 22)},
     ("ball_in_cup_catch", 100_000): {"CURL": (769, 43), "SAC+AE": (391, 82)},
 }
-VARIANTS = ("full", "no-style", "no-content", "sac-ae")  # the paper's Figure 4 ablation
+VARIANTS = ("full", "no-style", "no-content", "sac base")  # the paper's Figure 4 ablation (its "SAC-AE" bar: the base alone)
 FRAMES = (100_000, 500_000)
 
 
 def variant_of(cfg: dict) -> str:
-    """The paper's names on SAC (full CIBC, the no-style / no-content ablations, SAC-AE = the base
-    alone); on another base its name, '+cibc' and the ablation. Reads both config.json layouts
+    """The paper's names on SAC (full CIBC, the no-style / no-content ablations, 'sac base' = the base
+    alone, the paper's "SAC-AE" bar; ours has no autoencoder); on another base its name, '+cibc' and the ablation. Reads both config.json layouts
     (before agents were parts, CIBC's fields sat in `agent`)."""
     agent = cfg.get("agent", {})
     base = agent.get("name", "sac")
     cibc = cfg["cibc"] if "cibc" in cfg else agent
     if cibc is None:
-        return "sac-ae" if base == "sac" else base
+        return "sac base" if base == "sac" else base
     style, content = cibc.get("style", True), cibc.get("content", True)
     if base == "sac":
         return {(True, True): "full", (False, True): "no-style", (True, False): "no-content",
-                (False, False): "sac-ae"}[(style, content)]
+                (False, False): "sac base"}[(style, content)]
     return base + "+cibc" + {(True, True): "", (False, True): " no-style", (True, False): " no-content"}[
         (style, content)]
 
@@ -130,7 +130,7 @@ def gpu_table(records: list[Record]) -> list[str]:
     lines = []
     for frames in FRAMES:
         lines += [f"### {frames // 1000}k frames", "",
-                  "| task | setting | " + " | ".join(f"CIBC {v}" for v in VARIANTS) + " | CURL (published) | "
+                  "| task | setting | " + " | ".join(f"CIBC {v}" if v != "sac base" else "SAC base, no CIBC" for v in VARIANTS) + " | CURL (published) | "
                   "SAC+AE (published) |", "|---" * (4 + len(VARIANTS)) + "|"]
         grouped = groups(records)
         keys = sorted({(t, s) for (t, s), by in grouped.items()

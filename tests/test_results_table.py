@@ -56,5 +56,10 @@ def test_table_pools_seeds_and_sits_beside_the_published_numbers(tmp_path):
 
 def test_variant_names_follow_the_ablation_flags():
     assert results_table.variant_of({"agent": {"style": False, "content": True}}) == "no-style"
-    assert results_table.variant_of({"agent": {"style": False, "content": False}}) == "sac-ae"
+    assert results_table.variant_of({"agent": {"style": False, "content": False}}) == "sac base"
+    # today's layout: the base agent by name, CIBC's fields apart (None: the base alone)
+    assert results_table.variant_of({"agent": {"name": "sac"}, "cibc": None}) == "sac base"
+    assert results_table.variant_of({"agent": {"name": "drqv2"}, "cibc": None}) == "drqv2"
+    assert results_table.variant_of({"agent": {"name": "drqv2"}, "cibc": {"style": True, "content": True}}) == "drqv2+cibc"
+    assert results_table.variant_of({"agent": {"name": "sac"}, "cibc": {"style": False, "content": True}}) == "no-style"
     assert results_table.variant_of({}) == "full"
