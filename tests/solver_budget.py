@@ -18,19 +18,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cibc_jax import envs  # noqa: E402
-from test_parity import dm_rollout  # noqa: E402
+from test_parity import dm_rollout, one_step_from_states  # noqa: E402
 
 
 def error(task: str, iterations: int) -> float:
     env, ref = envs.make(task, iterations=iterations, ls_iterations=2 * iterations), dm_rollout(task)
 
-    @jax.jit
-    @jax.vmap
-    def step(qpos, qvel, act, action):
-        return env.sim.control_step(env.data_from_state(qpos, qvel, act=act), action).qpos
-
-    got = np.asarray(step(*(jnp.asarray(ref[name], jnp.float32) for name in ("dyn_qpos", "dyn_qvel", "dyn_act")),
-                          jnp.asarray(ref["dyn_action"], jnp.float32)))
+    got = np.asarray(one_step_from_states(env, ref))
     return float(np.abs(got - ref["dyn_next"]).max())
 
 

@@ -25,8 +25,10 @@ from conftest import cached_env
 
 N_STATES = 60        # reward parity: >= 50 states per task
 N_DYNAMICS = 24      # dynamics parity: one control step from this many states
-N_CONTACT_STATES = 8  # ... and from up to this many states with contacts
-CONTACT_SEARCH_STEPS = 2000
+N_CONTACT_STATES = 64  # ... and from up to this many states with contacts,
+CONTACT_SEEDS = 4      # drawn from rollouts of this many seeds (16 each),
+CONTACT_EVERY = 5      # at least this many control steps apart
+CONTACT_SEARCH_STEPS = 2000  # per seed
 PIXEL_STEPS = (0, 9, 19, 29, 44)  # segmentation parity states (two episodes)
 N_RESETS = 256
 SEG_SIZE = 84
@@ -74,18 +76,26 @@ def dm_rollout(task: str):
     out["control_timestep"] = env.control_timestep()
 
     # One-step dynamics from recorded states, stepped by dm_control from exactly that state:
-    # N_DYNAMICS states of the rollout, and up to N_CONTACT_STATES more in which something touches
-    # (a random rollout of some tasks, finger's, rarely makes contact, and without contacts the
-    # solver budget is never exercised).
+    # N_DYNAMICS states of the rollout, and up to N_CONTACT_STATES more in which something touches,
+    # from random rollouts of CONTACT_SEEDS seeds (a random rollout of some tasks, finger's, rarely
+    # makes contact, and without contacts the solver budget is never exercised; one seed's states
+    # missed errors that other seeds' quadruped states showed).
     starts = [((j * N_STATES) // N_DYNAMICS) for j in range(N_DYNAMICS)]
     states = [(out["qpos"][k], out["qvel"][k], out["act"][k]) for k in starts]
-    env.reset()
-    for _ in range(CONTACT_SEARCH_STEPS):
-        if len(states) - N_DYNAMICS >= N_CONTACT_STATES:
-            break
-        env.step(rng.uniform(spec.minimum, spec.maximum))
-        if physics.data.ncon > 0:
-            states.append((physics.data.qpos.copy(), physics.data.qvel.copy(), physics.data.act.copy()))
+    for seed in range(CONTACT_SEEDS):
+        search = suite.load(domain, name, task_kwargs={"random": 100 + seed})
+        search_rng, found, last = np.random.default_rng(100 + seed), 0, -CONTACT_EVERY
+        search.reset()
+        for t in range(CONTACT_SEARCH_STEPS):
+            if found >= N_CONTACT_STATES // CONTACT_SEEDS:
+                break
+            ts = search.step(search_rng.uniform(spec.minimum, spec.maximum))
+            if ts.last():
+                search.reset()
+            p = search.physics
+            if p.data.ncon > 0 and t - last >= CONTACT_EVERY:
+                states.append((p.data.qpos.copy(), p.data.qvel.copy(), p.data.act.copy()))
+                found, last = found + 1, t
     actions, nexts, contacts = [], [], []
     n_sub = int(round(env.control_timestep() / physics.model.opt.timestep))
     for qpos, qvel, act in states:
@@ -170,19 +180,32 @@ def test_reward_parity(task):
     np.testing.assert_allclose(got, ref["reward"], atol=1e-4)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("task", envs.TASKS)
-def test_dynamics_parity(task):
-    env, ref = ours(task), dm_rollout(task)
-
+def one_step_from_states(env, ref, chunk: int = 8):
+    """qpos after one control step from each recorded state, `chunk` states per vmapped call (one
+    vmap over all ~90 states of quadruped deadlocked XLA's CPU runtime, twice, with every thread
+    waiting; chunks of 8 do not)."""
     @jax.jit
     @jax.vmap
     def step(qpos, qvel, act, action):
         data = env.data_from_state(qpos, qvel, act=act)
         return env.sim.control_step(data, action).qpos
 
-    got = np.asarray(step(*(jnp.asarray(ref[name], jnp.float32) for name in ("dyn_qpos", "dyn_qvel", "dyn_act")),
-                          jnp.asarray(ref["dyn_action"], jnp.float32)))
+    inputs = [np.asarray(ref[name], np.float32) for name in ("dyn_qpos", "dyn_qvel", "dyn_act", "dyn_action")]
+    n = len(inputs[0])
+    out = []
+    for lo in range(0, n, chunk):
+        part = [x[lo:lo + chunk] for x in inputs]
+        pad = chunk - len(part[0])  # one compiled shape: the last chunk is padded with its first state
+        part = [np.concatenate([x, np.repeat(x[:1], pad, 0)]) if pad else x for x in part]
+        out.append(np.asarray(step(*map(jnp.asarray, part)))[:chunk - pad])
+    return np.concatenate(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_dynamics_parity(task):
+    env, ref = ours(task), dm_rollout(task)
+    got = one_step_from_states(env, ref)
     err = np.abs(got - ref["dyn_next"]).max()
     _figure(task, "dynamics_max_abs_dqpos", err)
     _figure(task, "dynamics_states_with_contacts", sum(c > 0 for c in ref["dyn_contacts"]))

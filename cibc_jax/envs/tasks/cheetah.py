@@ -15,6 +15,8 @@ class Cheetah(Task):
     name = "run"
     control_timestep = 0.01
     reward_terms = ("speed",)
+    # One control step from 64 contact states of 4 seeds: max |dqpos| 4.8e-3 at 4/8, 2.2e-7 at 5/10.
+    solver_iterations, solver_ls_iterations = 5, 10
 
     def bind(self, sim):
         super().bind(sim)

@@ -24,9 +24,9 @@ class Finger(Task):
             raise ValueError(f"unknown finger task {name!r}")
         self.name = name
         self.turn = name != "spin"
-        # The smallest budget that passes dynamics parity from states with contacts (turn 1: 0.37,
-        # 2: 6.8e-3, 3: 8.4e-6 max |dqpos|; spin 2: 3.2e-2, 3 and 4: 1.7e-5).
-        self.solver_iterations, self.solver_ls_iterations = 3, 6
+        # The smallest budget that passes dynamics parity from 64 contact states of 4 seeds: 4/8 (the
+        # default; max |dqpos| turn 3.1e-5, spin 5.5e-5). 3/6 passed 8 states of one seed (8.4e-6,
+        # 1.7e-5) but not the wider set (turn 3.9e-3, spin 1.6e-3).
         self.reward_terms = ("distance_to_target",) if self.turn else ("hinge_velocity",)
         # Turn keeps its target in the model (site_pos), drawn anew every episode.
         self.task_state_source = {"target_pos": ("site_pos", "target")} if self.turn else {}

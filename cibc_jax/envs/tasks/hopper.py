@@ -13,6 +13,8 @@ _HOP_SPEED = 2.0
 class Hopper(Task):
     domain = "hopper"
     control_timestep = 0.02
+    # One control step from 64 contact states of 4 seeds: max |dqpos| 3.9e-4 at 4/8, 8.8e-7 at 5/10.
+    solver_iterations, solver_ls_iterations = 5, 10
 
     def __init__(self, name: str):
         if name not in ("stand", "hop"):

@@ -40,6 +40,9 @@ class Quadruped(Task):
     control_timestep = 0.02
     camera_id = 2  # the pixel camera DrQ-v2 uses for the quadruped ('y', tracking the body)
     reward_terms = ("upright", "move", "torso_velocity")
+    # One control step from 64 contact states of 4 seeds' random rollouts: max |dqpos| 3.8e-2 at 4
+    # iterations, 6.3e-3 at 5, 8.3e-5 at 6, 9.6e-7 at 8 (the parity bar is 1e-4): 6 is the smallest.
+    solver_iterations, solver_ls_iterations = 6, 12
 
     def __init__(self, name: str):
         if name not in _SPEEDS:
