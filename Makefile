@@ -13,14 +13,15 @@ ARGS   ?=
 WORKERS ?= 2
 PYTEST  = $(PY) -m pytest -q -n $(WORKERS) --dist loadfile tests
 
-.PHONY: help setup test test-fast train evaluate bench bench-env bench-update bench-seeds bench-train clean
+.PHONY: help setup test test-fast test-sharding-py311 train evaluate bench bench-env bench-update bench-seeds bench-train clean
 
 help:
 	@echo "make setup              create $(VENV) and install cibc_jax[dev] (pinned by constraints.txt)"
 	@echo "make train TASK=walker_walk [ARGS='--frames 100000 --seeds 3']   train; --help lists every flag"
 	@echo "make evaluate RUN=runs/NAME [ARGS='--video']   deterministic episodes from the newest checkpoint"
-	@echo "make test               the whole test suite (what CI runs; ~17.5 min on 2 CPU cores, cold)"
-	@echo "make test-fast          the tests under ~10 s each (~2.5 min on 2 CPU cores, cold)"
+	@echo "make test               the whole test suite (what CI runs; times: docs/BENCHMARKS.md, Test lanes)"
+	@echo "make test-fast          the tests under ~10 s each"
+	@echo "make test-sharding-py311  the sharding test on Python 3.11 / jax 0.10.2 (CI runs it too)"
 	@echo "make bench              env, update, seed-loop and training benchmarks; JSON in bench_results/"
 
 $(STAMP): pyproject.toml constraints.txt constraints-py311.txt
@@ -38,6 +39,12 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	MUJOCO_GL=osmesa $(PYTEST) -m "not slow"
+
+# The sharding test on Python 3.11 / jax 0.10.2 (constraints-py311.txt): XLA:CPU of jax 0.11.2
+# segfaults compiling its forced 4-device program, so under 3.12 the module is skipped.
+test-sharding-py311:
+	$(MAKE) setup VENV=.venv311 PYTHON=python3.11
+	MUJOCO_GL=osmesa .venv311/bin/python -m pytest -q tests/test_sharding.py
 
 train: $(STAMP)
 	$(PY) -m cibc_jax.train --task $(TASK) $(ARGS)

@@ -19,7 +19,7 @@ from cibc_jax import run_dir as rd
 from cibc_jax.config import AGENT_CONFIGS, CIBCConfig, ConfigError, TrainConfig, differences
 from cibc_jax.defaults import defaults_for
 
-_RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16", "list_tasks", "tensorboard")
+_RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16", "list_tasks", "tensorboard", "compilation_cache")
 _CHOICE_FLAGS = ("agent", "cibc")
 
 
@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--size", type=int, help="image height and width (sets --height and --width)")
     run.add_argument("--bf16", action="store_true", help="same as --compute-dtype bfloat16")
     run.add_argument("--list-tasks", action="store_true", help="list the tasks and their action repeats, and exit")
+    run.add_argument("--compilation-cache", metavar="DIR",
+                     help="JAX's persistent compilation cache in DIR: a later run of the same program (same jax, "
+                          "jaxlib and device kind; DIR may be copied to another machine) loads instead of compiling")
     run.add_argument("--tensorboard", action=argparse.BooleanOptionalAction,
                      help="TensorBoard events in RUN/tb/ beside metrics.jsonl (default: on)")
     _add_fields(p.add_argument_group("training (TrainConfig)"), TrainConfig)
@@ -122,6 +125,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fields(p.add_argument_group("CIBC (CIBCConfig): the transfer networks and the adversarial encoder loss"),
                 CIBCConfig)
     return p
+
+
+def use_compilation_cache(directory: str) -> None:
+    """JAX's persistent compilation cache in `directory` for this process (programs that take
+    over half a second to compile are kept)."""
+    import jax
+    os.makedirs(directory, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", os.path.abspath(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def python_command() -> str:
@@ -179,6 +192,12 @@ def main(argv=None) -> int:
     if args.get("list_tasks"):
         print(tasks_table())
         return 0
+    if args.get("compilation_cache"):
+        use_compilation_cache(args["compilation_cache"])
+        if os.environ.get("PYTHONHASHSEED") in (None, "random"):
+            print("note: PYTHONHASHSEED is not set: the training program's cache key then differs in every "
+                  "process and the cache never hits (set PYTHONHASHSEED=0; README: 'Compilation cache')",
+                  file=sys.stderr)
     try:
         if "resume" in args:
             out = args["resume"]

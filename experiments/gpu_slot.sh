@@ -18,7 +18,8 @@
 set -u
 res=${1:?usage: gpu_slot.sh RES}
 mkdir -p "$res"; res=$(cd "$res" && pwd)   # absolute: steps change directory
-export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-$PWD/.jax_cache_gpu}
+# PYTHONHASHSEED=0: the program's cache key depends on Python's hash order (README, 'Compilation cache').
+export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-$PWD/.jax_cache_gpu}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
 here=$(cd "$(dirname "$0")" && pwd)
 quiet() { grep -v -i "failed to import warp" || true; }

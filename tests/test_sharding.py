@@ -10,7 +10,13 @@ import pytest
 from tiny import TIMINGS
 
 HERE = os.path.dirname(__file__)
-pytestmark = pytest.mark.slow
+# XLA:CPU of jax 0.11.2 segfaults compiling the 4-forced-device program (SIGSEGV inside
+# backend_compile_and_load, with this code and with the code of 2026-12-14 alike; jax 0.10.2
+# compiles and runs it). CI runs this module on Python 3.11 / jax 0.10.2 (`make test-sharding-py311`).
+JAX_011_CPU = tuple(int(x) for x in __import__("jax").__version__.split(".")[:2]) >= (0, 11)
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(JAX_011_CPU, reason="XLA:CPU of jax 0.11 segfaults compiling the forced "
+                                                     "4-device program; run by make test-sharding-py311")]
 
 
 def _run(devices, out):
