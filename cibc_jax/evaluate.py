@@ -93,8 +93,7 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
     started = time.perf_counter()
     returns, video_frames = [], None
     for s in range(cfg.seeds):
-        state = jax.tree.map(lambda a, x: x[s] if a == 0 and x is not None else x, axes, agents,
-                             is_leaf=lambda a: a is None)
+        state = seeds.seed_at(agents, axes, s)
         total, pictures = rollout(agent.policy_params(jax.tree.map(jnp.asarray, state)),
                                   jax.random.fold_in(jax.random.PRNGKey(seed), s))
         returns.append([float(x) for x in np.asarray(total)])

@@ -49,10 +49,15 @@ def broadcast_shared(states, axes, seeds: int):
                         axes, states, is_leaf=lambda a: a is None)
 
 
-def first_seed(states, axes):
-    """Seed 0's state alone: per-seed leaves indexed at 0, shared leaves as they are."""
-    return jax.tree.map(lambda a, x: x[0] if a == 0 and x is not None else x, axes, states,
+def seed_at(states, axes, seed: int):
+    """One seed's state alone: per-seed leaves indexed at `seed`, shared leaves as they are."""
+    return jax.tree.map(lambda a, x: x[seed] if a == 0 and x is not None else x, axes, states,
                         is_leaf=lambda a: a is None)
+
+
+def first_seed(states, axes):
+    """Seed 0's state alone (`seed_at(states, axes, 0)`)."""
+    return seed_at(states, axes, 0)
 
 
 def over_seeds(kind: str, fn: Callable, shared_axes: Callable) -> Callable:

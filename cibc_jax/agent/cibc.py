@@ -27,7 +27,7 @@ from flax import struct
 from cibc_jax.agent.cibc_losses import make_cibc_losses
 from cibc_jax.agent.contrastive import content_randomize, info_nce_loss, style_randomize
 from cibc_jax.agent.protocol import blocked_updates
-from cibc_jax.agent.sac import SAC
+from cibc_jax.agent.sac import SAC, due
 from cibc_jax.agent.sac_losses import to_unit
 from cibc_jax.config import CIBCConfig
 from cibc_jax.networks import TransferNet
@@ -66,10 +66,6 @@ def cibc_parts(config: CIBCConfig, base) -> CIBCParts:
     return CIBCParts(transfer=transfer, adversary_opt=optax.adam(config.adversary_lr),
                      style_opt=optax.adam(config.style_lr), content_opt=optax.adam(config.content_lr),
                      losses=make_cibc_losses(config, transfer, base.features))
-
-
-def _due(step: jax.Array, every: int) -> jax.Array:
-    return (step % every) == 0
 
 
 def _bilinear(key, dim):
@@ -181,16 +177,16 @@ class CIBC:
         s = state.replace(step=step)
         if c.encoder_adv_every == c.transfer_every:
             # One cond per update: the adversarial and transfer steps fall on the same updates.
-            s, cibc_metrics = jax.lax.cond(_due(step, c.transfer_every), lambda x: both(x, True),
+            s, cibc_metrics = jax.lax.cond(due(step, c.transfer_every), lambda x: both(x, True),
                                            lambda x: both(x, False), s)
         else:
-            s, transfer = jax.lax.cond(_due(step, c.transfer_every), lambda x: transfer_part(x, True),
+            s, transfer = jax.lax.cond(due(step, c.transfer_every), lambda x: transfer_part(x, True),
                                        lambda x: transfer_part(x, False), s)
-            s, adversarial = jax.lax.cond(_due(step, c.encoder_adv_every), lambda x: adversary_part(x, True),
+            s, adversarial = jax.lax.cond(due(step, c.encoder_adv_every), lambda x: adversary_part(x, True),
                                           lambda x: adversary_part(x, False), s)
             cibc_metrics = {**transfer, **adversarial}
-        adversarial_ran = _due(step, c.encoder_adv_every).astype(jnp.float32)
-        transfer_ran = _due(step, c.transfer_every).astype(jnp.float32)
+        adversarial_ran = due(step, c.encoder_adv_every).astype(jnp.float32)
+        transfer_ran = due(step, c.transfer_every).astype(jnp.float32)
         counts = {**{k: adversarial_ran for k in names["adversarial"]}, **{k: transfer_ran for k in names["transfer"]}}
         return s, {**cibc_metrics, "counts": counts}
 

@@ -29,6 +29,7 @@ from flax import struct
 
 from cibc_jax.agent.contrastive import info_nce_logits, info_nce_loss
 from cibc_jax.agent.protocol import BatchSpec, blocked_updates
+from cibc_jax.agent.sac import compute_dtype, due, soft_update, when
 from cibc_jax.config import CURLConfig
 from cibc_jax.networks.curl import CURLActor, CURLEncoder, CURLQ, center_crop, random_crop
 
@@ -49,7 +50,7 @@ class CURLModules:
 
 @functools.lru_cache(maxsize=None)
 def curl_modules(config: CURLConfig, action_size: int) -> CURLModules:
-    dtype = jnp.bfloat16 if config.compute_dtype == "bfloat16" else jnp.float32
+    dtype = compute_dtype(config)
     return CURLModules(
         encoder=CURLEncoder(config.num_filters, config.num_conv_layers, config.feature_dim, dtype),
         q=CURLQ(config.hidden_dim, dtype),
@@ -93,10 +94,6 @@ def squashed_sample(key, mean, log_std):
     return pi, log_prob
 
 
-def _due(step, every: int):
-    return (step % every) == 0
-
-
 @dataclasses.dataclass(frozen=True)
 class CURL:
     """CURL (see the module docstring); the `Agent` protocol and CIBC's encoder hooks."""
@@ -119,7 +116,7 @@ class CURL:
 
     @property
     def compute_dtype(self):
-        return jnp.bfloat16 if self.config.compute_dtype == "bfloat16" else jnp.float32
+        return compute_dtype(self.config)
 
     def modules(self, action_size: int) -> CURLModules:
         return curl_modules(self.config, action_size)
@@ -189,8 +186,8 @@ class CURL:
         step = state.step + 1
         k_obs, k_next, k_pos, k_critic, k_actor = jax.random.split(key, 5)
         if position is None:
-            actor_due, target_due, curl_due = (_due(step, c.actor_update_every), _due(step, c.target_update_every),
-                                               _due(step, c.curl_update_every))
+            actor_due, target_due, curl_due = (due(step, c.actor_update_every), due(step, c.target_update_every),
+                                               due(step, c.curl_update_every))
         else:
             actor_due = (position + 1) % c.actor_update_every == 0
             target_due = (position + 1) % c.target_update_every == 0
@@ -249,14 +246,13 @@ class CURL:
             return (state.actor, state.actor_opt_state, state.log_alpha, state.alpha_opt_state,
                     {"actor_loss": zero, "entropy": zero, "alpha_loss": zero})
 
-        actor, actor_opt_state, log_alpha, alpha_opt_state, actor_metrics = _when(actor_due, actor_run, actor_skip)
+        actor, actor_opt_state, log_alpha, alpha_opt_state, actor_metrics = when(actor_due, actor_run, actor_skip)
 
         def target_run(_):
-            soft = lambda t, o, tau: jax.tree.map(lambda a, b: (1 - tau) * a + tau * b, t, o)  # noqa: E731
-            return {"encoder": soft(state.critic_target["encoder"], critic["encoder"], c.encoder_tau),
-                    "q": soft(state.critic_target["q"], critic["q"], c.critic_tau)}
+            return {"encoder": soft_update(state.critic_target["encoder"], critic["encoder"], c.encoder_tau),
+                    "q": soft_update(state.critic_target["q"], critic["q"], c.critic_tau)}
 
-        critic_target = _when(target_due, target_run, lambda _: state.critic_target)
+        critic_target = when(target_due, target_run, lambda _: state.critic_target)
 
         def curl_run(_):
             z_pos = jax.lax.stop_gradient(encode(critic_target["encoder"], positives))
@@ -276,7 +272,7 @@ class CURL:
         def curl_skip(_):
             return critic["encoder"], state.encoder_opt_state, state.w, state.w_opt_state, jnp.zeros(())
 
-        encoder, encoder_opt_state, w, w_opt_state, curl_loss = _when(curl_due, curl_run, curl_skip)
+        encoder, encoder_opt_state, w, w_opt_state, curl_loss = when(curl_due, curl_run, curl_skip)
         new = state.replace(critic={**critic, "encoder": encoder}, critic_target=critic_target, actor=actor, w=w,
                             log_alpha=log_alpha, critic_opt_state=critic_opt_state, actor_opt_state=actor_opt_state,
                             alpha_opt_state=alpha_opt_state, encoder_opt_state=encoder_opt_state,
@@ -287,8 +283,3 @@ class CURL:
                               "curl_loss": curl_ran}}
         return new, metrics
 
-
-def _when(due, run, skip, operand=None):
-    if isinstance(due, bool):
-        return run(operand) if due else skip(operand)
-    return jax.lax.cond(due, run, skip, operand)

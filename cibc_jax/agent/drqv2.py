@@ -25,6 +25,7 @@ from flax import struct
 
 from cibc_jax.agent.augment import random_shift
 from cibc_jax.agent.protocol import BatchSpec, scan_updates
+from cibc_jax.agent.sac import compute_dtype, soft_update
 from cibc_jax.config import DrQV2Config
 from cibc_jax.networks.drqv2 import DrQActor, DrQCritic, DrQEncoder
 
@@ -42,7 +43,7 @@ class DrQV2Modules:
 
 @functools.lru_cache(maxsize=None)
 def drqv2_modules(config: DrQV2Config, action_size: int) -> DrQV2Modules:
-    dtype = jnp.bfloat16 if config.compute_dtype == "bfloat16" else jnp.float32
+    dtype = compute_dtype(config)
     return DrQV2Modules(encoder=DrQEncoder(config.num_filters, dtype),
                         actor=DrQActor(action_size, config.feature_dim, config.hidden_dim, dtype),
                         critic=DrQCritic(config.feature_dim, config.hidden_dim, dtype),
@@ -110,7 +111,7 @@ class DrQV2:
 
     @property
     def compute_dtype(self):
-        return jnp.bfloat16 if self.config.compute_dtype == "bfloat16" else jnp.float32
+        return compute_dtype(self.config)
 
     def modules(self, action_size: int) -> DrQV2Modules:
         return drqv2_modules(self.config, action_size)
@@ -179,8 +180,7 @@ class DrQV2:
         (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
         a_updates, actor_opt_state = m.opt.update(a_grads, state.actor_opt_state, state.actor)
         actor = optax.apply_updates(state.actor, a_updates)
-        critic_target = jax.tree.map(lambda t, o: (1 - config.critic_tau) * t + config.critic_tau * o,
-                                     state.critic_target, critic)
+        critic_target = soft_update(state.critic_target, critic, config.critic_tau)
         entropy = state.action_size * (0.5 + 0.5 * jnp.log(2 * jnp.pi) + jnp.log(std))
         new = state.replace(encoder=encoder, actor=actor, critic=critic, critic_target=critic_target,
                             encoder_opt_state=encoder_opt_state, actor_opt_state=actor_opt_state,

@@ -82,11 +82,13 @@ class SACPolicy(struct.PyTreeNode):
     action_size: int = struct.field(pytree_node=False)
 
 
-def _due(step: jax.Array, every: int) -> jax.Array:
+def due(step: jax.Array, every: int) -> jax.Array:
+    """Whether a part run every `every` updates is due at update `step` (counted from 1)."""
     return (step % every) == 0
 
 
-def _soft_update(target, online, tau: float):
+def soft_update(target, online, tau: float):
+    """(1 - tau) target + tau online, leaf by leaf (a target network's soft update)."""
     return jax.tree.map(lambda t, o: (1 - tau) * t + tau * o, target, online)
 
 
@@ -196,7 +198,7 @@ class SAC:
         keys = update_keys(key)
         batch = augment_batch(config, batch, keys["augment"])
         if position is None:
-            actor_due, target_due = _due(step, config.actor_update_every), _due(step, config.target_update_every)
+            actor_due, target_due = due(step, config.actor_update_every), due(step, config.target_update_every)
         else:  # static inside a block that starts at a multiple of the block size
             actor_due = (position + 1) % config.actor_update_every == 0
             target_due = (position + 1) % config.target_update_every == 0
@@ -214,8 +216,8 @@ class SAC:
         actor, actor_opt_state, log_alpha, alpha_opt_state, actor_metrics = when(actor_due, actor_run, actor_skip)
 
         def target_run(_):
-            return {"encoder": _soft_update(state.critic_target["encoder"], critic["encoder"], config.encoder_tau),
-                    "q": _soft_update(state.critic_target["q"], critic["q"], config.critic_tau)}
+            return {"encoder": soft_update(state.critic_target["encoder"], critic["encoder"], config.encoder_tau),
+                    "q": soft_update(state.critic_target["q"], critic["q"], config.critic_tau)}
 
         critic_target = when(target_due, target_run, lambda _: state.critic_target)
         new = state.replace(critic=critic, critic_target=critic_target, actor=actor, log_alpha=log_alpha,
