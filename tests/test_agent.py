@@ -12,6 +12,8 @@ from cibc_jax.agent import sac as sac_lib
 from cibc_jax.agent.sac_losses import to_unit
 from cibc_jax.config import CIBCConfig, SACConfig
 
+import bandit
+
 OBS = (32, 32, 9)
 A = 2
 B = 8
@@ -386,38 +388,11 @@ def test_update_under_key_reuse_checking(state, batch):
 
 @pytest.mark.slow
 def test_agent_learns_a_pixel_bandit():
-    """An honest learning check: a one-step task whose optimal action is read off the pixels.
-
-    Bright frames want action +0.6 on both dims, dark frames -0.6; reward 1 - mean((a - a*)^2).
-    After training, the deterministic policy must be near-optimal on both kinds of frame,
-    where a random policy earns much less (its expected reward is about 0.3).
-    """
+    """An honest learning check on tests/bandit.py's one-step pixel task (random policy: ~0.3)."""
     cibc = make_cibc(sac=dict(actor_update_every=1, init_temperature=0.01), transfer_every=25, encoder_adv_every=25)
     s = cibc.init(jax.random.PRNGKey(11), OBS, A)
-
-    def make(key, b=32):
-        k1, k2, k3 = jax.random.split(key, 3)
-        bright = jax.random.bernoulli(k1, 0.5, (b,))
-        noise = jax.random.randint(k2, (b,) + OBS, 0, 40)
-        obs = (jnp.where(bright[:, None, None, None], 180, 40) + noise).astype(jnp.uint8)
-        best = jnp.where(bright, 0.6, -0.6)[:, None] * jnp.ones((1, A))
-        action = jax.random.uniform(k3, (b, A), minval=-1, maxval=1)
-        reward = 1 - jnp.mean((action - best) ** 2, -1)
-        return dict(obs=obs, next_obs=obs, action=action, reward=reward, terminal=jnp.ones((b,))), best
-
-    @jax.jit
-    def train(s, key):
-        def body(s, k):
-            kb, ku = jax.random.split(k)
-            s, m = cibc.update(s, make(kb)[0], ku)
-            return s, m["critic_loss"]
-        return jax.lax.scan(body, s, jax.random.split(key, 400))
-
-    s, losses = train(s, jax.random.PRNGKey(12))
-    assert np.isfinite(np.asarray(losses)).all()
-    batch, best = make(jax.random.PRNGKey(99), 64)
-    greedy = cibc.act(cibc.policy_params(s), batch["obs"], jax.random.PRNGKey(0), deterministic=True)
-    reward = float(jnp.mean(1 - jnp.mean((greedy - best) ** 2, -1)))
-    random_reward = float(jnp.mean(batch["reward"]))
+    s, metrics = bandit.train(cibc, s, OBS, A, bandit.ends_by_terminal)
+    assert np.isfinite(np.asarray(metrics["critic_loss"])).all()
+    reward, random_reward = bandit.greedy_and_random_reward(cibc, s, OBS, A, bandit.ends_by_terminal)
     assert reward > 0.9, f"learned policy reward {reward:.3f}"
     assert reward > random_reward + 0.3

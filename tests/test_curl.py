@@ -13,6 +13,8 @@ from cibc_jax.agent.contrastive import info_nce_logits, info_nce_loss
 from cibc_jax.config import CIBCConfig, CURLConfig
 from cibc_jax.networks.curl import center_crop, random_crop
 
+import bandit
+
 OBS = (32, 32, 9)
 SIZE = 24
 A = 2
@@ -195,31 +197,11 @@ def test_cibc_over_curl_takes_the_critics_encoder_as_g_f(state):
 
 @pytest.mark.slow
 def test_curl_learns_a_pixel_bandit():
-    """Bright frames want action +0.6, dark frames -0.6; reward 1 - mean((a - a*)^2), terminal.
-    A random policy earns about 0.3."""
+    """tests/bandit.py's one-step pixel task (random policy: ~0.3)."""
     curl = agent.CURL(CURLConfig(hidden_dim=64, feature_dim=16, image_size=SIZE, actor_update_every=1,
                                  init_temperature=0.01))
     s = curl.init(jax.random.PRNGKey(11), OBS, A)
-
-    def make(key, b=32):
-        k1, k2, k3 = jax.random.split(key, 3)
-        bright = jax.random.bernoulli(k1, 0.5, (b,))
-        obs = (jnp.where(bright[:, None, None, None], 180, 40) + jax.random.randint(k2, (b,) + OBS, 0, 40))
-        best = jnp.where(bright, 0.6, -0.6)[:, None] * jnp.ones((1, A))
-        action = jax.random.uniform(k3, (b, A), minval=-1, maxval=1)
-        return dict(obs=obs.astype(jnp.uint8), next_obs=obs.astype(jnp.uint8), action=action,
-                    reward=1 - jnp.mean((action - best) ** 2, -1), terminal=jnp.ones((b,))), best
-
-    @jax.jit
-    def train(s, key):
-        def body(s, k):
-            kb, ku = jax.random.split(k)
-            return curl.update(s, make(kb)[0], ku)[0], None
-        return jax.lax.scan(body, s, jax.random.split(key, 400))[0]
-
-    s = train(s, jax.random.PRNGKey(12))
-    batch, best = make(jax.random.PRNGKey(99), 64)
-    greedy = curl.act(curl.policy_params(s), batch["obs"], jax.random.PRNGKey(0), deterministic=True)
-    reward = float(jnp.mean(1 - jnp.mean((greedy - best) ** 2, -1)))
+    s, _ = bandit.train(curl, s, OBS, A, bandit.ends_by_terminal)
+    reward, random_reward = bandit.greedy_and_random_reward(curl, s, OBS, A, bandit.ends_by_terminal)
     assert reward > 0.9, f"learned policy reward {reward:.3f}"
-    assert reward > float(jnp.mean(batch["reward"])) + 0.3
+    assert reward > random_reward + 0.3

@@ -10,6 +10,8 @@ from cibc_jax import agent
 from cibc_jax.agent import drqv2 as drq_lib
 from cibc_jax.config import CIBCConfig, DrQV2Config
 
+import bandit
+
 OBS = (24, 24, 9)
 A = 2
 B = 8
@@ -180,31 +182,10 @@ def test_cibc_over_drqv2_uses_encoder_and_critic_trunk_as_g_f(state):
 
 @pytest.mark.slow
 def test_drqv2_learns_a_pixel_bandit():
-    """Bright frames want action +0.6, dark frames -0.6; reward 1 - mean((a - a*)^2), discount 0.
-    A random policy earns about 0.3."""
+    """tests/bandit.py's one-step pixel task, ended by a discount of 0 (random policy: ~0.3)."""
     drq = agent.DrQV2(DrQV2Config(hidden_dim=64, feature_dim=16, lr=1e-3, std_steps=100, shift_pad=2))
     s = drq.init(jax.random.PRNGKey(11), OBS, A)
-
-    def make(key, b=32):
-        k1, k2, k3 = jax.random.split(key, 3)
-        bright = jax.random.bernoulli(k1, 0.5, (b,))
-        obs = (jnp.where(bright[:, None, None, None], 180, 40) + jax.random.randint(k2, (b,) + OBS, 0, 40))
-        best = jnp.where(bright, 0.6, -0.6)[:, None] * jnp.ones((1, A))
-        action = jax.random.uniform(k3, (b, A), minval=-1, maxval=1)
-        return dict(obs=obs.astype(jnp.uint8), next_obs=obs.astype(jnp.uint8), action=action,
-                    reward=1 - jnp.mean((action - best) ** 2, -1), discount=jnp.zeros((b,)),
-                    agent_steps=jnp.int32(1000)), best
-
-    @jax.jit
-    def train(s, key):
-        def body(s, k):
-            kb, ku = jax.random.split(k)
-            return drq.update(s, make(kb)[0], ku)[0], None
-        return jax.lax.scan(body, s, jax.random.split(key, 400))[0]
-
-    s = train(s, jax.random.PRNGKey(12))
-    batch, best = make(jax.random.PRNGKey(99), 64)
-    greedy = drq.act(drq.policy_params(s), batch["obs"], jax.random.PRNGKey(0), deterministic=True)
-    reward = float(jnp.mean(1 - jnp.mean((greedy - best) ** 2, -1)))
+    s, _ = bandit.train(drq, s, OBS, A, bandit.ends_by_discount)
+    reward, random_reward = bandit.greedy_and_random_reward(drq, s, OBS, A, bandit.ends_by_discount)
     assert reward > 0.9, f"learned policy reward {reward:.3f}"
-    assert reward > float(jnp.mean(batch["reward"])) + 0.3
+    assert reward > random_reward + 0.3
