@@ -184,6 +184,15 @@ def config_from_flags(given: dict, base: TrainConfig | None = None) -> TrainConf
     return dataclasses.replace(base, agent=agent_cfg, cibc=cibc, **train)
 
 
+def cache_key_follows_hash_seed(version: str | None = None) -> bool:
+    """Whether this jax's persistent-cache keys change with Python's hash seed: measured for jax 0.10.2
+    (every program's serialized compile options differed between two processes), not for 0.11.2."""
+    import jax
+
+    major, minor = (int(x) for x in (version or jax.__version__).split(".")[:2])
+    return (major, minor) < (0, 11)
+
+
 def main(argv=None) -> int:
     from cibc_jax import runner, stopping
 
@@ -194,10 +203,10 @@ def main(argv=None) -> int:
         return 0
     if args.get("compilation_cache"):
         use_compilation_cache(args["compilation_cache"])
-        if os.environ.get("PYTHONHASHSEED") in (None, "random"):
-            print("note: PYTHONHASHSEED is not set: the training program's cache key then differs in every "
-                  "process and the cache never hits (set PYTHONHASHSEED=0; README: 'Compilation cache')",
-                  file=sys.stderr)
+        if os.environ.get("PYTHONHASHSEED") in (None, "random") and cache_key_follows_hash_seed():
+            print("note: PYTHONHASHSEED is not set: under jax < 0.11 the compile options in every program's "
+                  "cache key differ between processes, so the cache never hits (set PYTHONHASHSEED=0; README: "
+                  "'Compilation cache')", file=sys.stderr)
     try:
         if "resume" in args:
             out = args["resume"]

@@ -18,7 +18,7 @@
 set -u
 res=${1:?usage: gpu_slot.sh RES}
 mkdir -p "$res"; res=$(cd "$res" && pwd)   # absolute: steps change directory
-# PYTHONHASHSEED=0: the program's cache key depends on Python's hash order (README, 'Compilation cache').
+# PYTHONHASHSEED=0: needed for cache hits under jax 0.10 only (README, 'Compilation cache'); harmless under 0.11.
 export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-$PWD/.jax_cache_gpu}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
 here=$(cd "$(dirname "$0")" && pwd)

@@ -118,6 +118,13 @@ def test_type_errors_and_an_empty_out_are_one_line(capsys):
         assert "--help" in lines[0] or message == "--out is empty"  # argparse's own errors point at --help
 
 
+def test_the_hash_seed_note_is_for_the_jax_versions_whose_cache_keys_follow_it():
+    # Measured 2026-12-15: jax 0.10.2's compile options in the cache key varied with PYTHONHASHSEED, 0.11.2's did not.
+    assert cli.cache_key_follows_hash_seed("0.10.2")
+    assert not cli.cache_key_follows_hash_seed("0.11.2")
+    assert not cli.cache_key_follows_hash_seed("1.0.0")
+
+
 def test_list_tasks(capsys):
     assert cli.main(["--list-tasks"]) == 0
     table = capsys.readouterr().out.splitlines()
