@@ -54,11 +54,13 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
         mean, ci = mean_and_ci(returns)
         label = labels[i] if labels else os.path.basename(os.path.normpath(run))
         low, high = np.clip(mean - ci, *RETURN_RANGE), np.clip(mean + ci, *RETURN_RANGE)  # returns cannot leave it
-        line, = ax.plot(frames, mean, label=f"{label} ({returns.shape[1]} seed{'s' if returns.shape[1] != 1 else ''})", marker="o" if len(frames) == 1 else None)
+        n = returns.shape[1]
+        line, = ax.plot(frames, mean, label=f"{label} ({n} seed{'s' if n != 1 else ''})",
+                        marker="o" if len(frames) == 1 else None)
         if len(frames) == 1:  # one evaluation: a marker, and the interval as an error bar
             ax.errorbar(frames, mean, yerr=[mean - low, high - mean], color=line.get_color(), capsize=3)
         ax.fill_between(frames, low, high, alpha=0.25, color=line.get_color())
-        seed_counts.add(returns.shape[1])
+        seed_counts.add(n)
     for label, value in (references or {}).items():
         ax.axhline(value, linestyle="--", color="gray", linewidth=1)
         ax.annotate(label, (0, value), xycoords=("axes fraction", "data"), fontsize=7, color="gray",

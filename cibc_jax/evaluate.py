@@ -17,7 +17,9 @@ from cibc_jax import _startup  # noqa: F401  (sets MUJOCO_GL before mujoco loads
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m cibc_jax.evaluate", description=__doc__.splitlines()[0],
+    from cibc_jax.cli import OneLineParser  # bad flags: one line, as for training
+
+    p = OneLineParser(prog="python -m cibc_jax.evaluate", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("run", metavar="RUN_DIR", help="a run directory (holds config.json and checkpoints/)")
     p.add_argument("--frames", type=int, default=None,
@@ -64,7 +66,7 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
     template = jax.eval_shape(lambda k: seeds.init_seeds(agent, k, env.observation_shape, env.action_size), keys)
     template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template)
-    agents, iteration = run.restore(template, cfg, warn=lambda m: say(m), part="agents", iteration=iteration,
+    agents, iteration = run.restore(template, cfg, warn=say, part="agents", iteration=iteration,
                                     quarantine=False)
     at_frames = schedule.frames(iteration)
     axes = agent.shared_axes(agents)
@@ -72,11 +74,14 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
     render_env = env if not video_size else envs.make(cfg.task, **{**cfg.env_kwargs(), "height": video_size,
                                                                     "width": video_size})
 
+    def picture(state):
+        """The first episode's frame for the video (nothing is rendered without --video)."""
+        return render_env.render(jax.tree.map(lambda x: x[0], state.data)) if video else None
+
     @jax.jit
     def rollout(policy, key):
-        """n deterministic episodes: (returns (n,), seed's first episode's frames (T + 1, H, W, 3))."""
+        """n deterministic episodes: (returns (n,), with --video the first episode's frames (T + 1, H, W, 3))."""
         start = jax.vmap(env.reset)(jax.random.split(key, n))
-        first = render_env.render(jax.tree.map(lambda x: x[0], start.data))
 
         def body(carry, _):
             state, total, ended = carry
@@ -84,11 +89,11 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
             state = jax.vmap(env.step)(state, action)
             total = total + jnp.where(ended, 0.0, state.reward)
             ended = ended | state.done | state.truncated
-            return (state, total, ended), render_env.render(jax.tree.map(lambda x: x[0], state.data))
+            return (state, total, ended), picture(state)
 
         (_, total, _), frames_ = jax.lax.scan(body, (start, jnp.zeros(n), jnp.zeros(n, bool)), None,
                                               length=env.max_agent_steps)
-        return total, jnp.concatenate([first[None], frames_])
+        return total, (jnp.concatenate([picture(start)[None], frames_]) if video else None)
 
     started = time.perf_counter()
     returns, video_frames = [], None
@@ -97,7 +102,7 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
         total, pictures = rollout(agent.policy_params(jax.tree.map(jnp.asarray, state)),
                                   jax.random.fold_in(jax.random.PRNGKey(seed), s))
         returns.append([float(x) for x in np.asarray(total)])
-        if s == 0:
+        if s == 0 and video:
             video_frames = np.asarray(pictures)
     record = {"run": os.path.abspath(run.path), "task": cfg.task, "frames": int(at_frames), "iteration": int(iteration),
               "episodes": n, "seed": int(seed), "returns": returns,
@@ -121,10 +126,7 @@ def main(argv=None) -> int:
     try:
         record = evaluate(args.run, args.frames, args.episodes, args.seed, args.video, args.video_size,
                           say=lambda m: print(m, file=sys.stderr))
-    except (ConfigError, rd.RunDirError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except rd.CheckpointError as err:
+    except (ConfigError, rd.RunDirError, rd.CheckpointError) as err:  # nothing to evaluate from
         print(f"error: {err}", file=sys.stderr)
         return 2
     for s, r in enumerate(record["mean_per_seed"]):

@@ -157,7 +157,8 @@ def check_extension(saved: TrainConfig, cfg: TrainConfig, env: envs.Env) -> None
 
 def is_complete(cfg: TrainConfig, out: str) -> bool:
     """Whether the run in `out` has logged its final evaluation (read from its rows, nothing built)."""
-    final = make_schedule(cfg).frames(make_schedule(cfg).total_iterations)
+    schedule = make_schedule(cfg)
+    final = schedule.frames(schedule.total_iterations)
     return any(r.get("frames") == final for r in rd.read_rows(out, "eval")) if os.path.isdir(out) else False
 
 

@@ -243,6 +243,10 @@ def test_evaluate_from_a_checkpoint_reads_the_agents_and_writes_returns_and_a_vi
     assert "no checkpoint at 100 frames" in err and "1536, 2048" in err and "Traceback" not in err
     assert evaluate.main([os.path.dirname(out), "--episodes", "2"]) == 2
     assert "no config.json" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        evaluate.main([out, "--episodes", "two"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and err.startswith("error: argument --episodes")
 
 
 def test_a_finished_run_extends_with_more_frames_and_says_when_it_is_complete(full_run, tmp_path, capsys):

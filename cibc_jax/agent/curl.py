@@ -185,13 +185,9 @@ class CURL:
         c, m = self.config, self.modules(state.action_size)
         step = state.step + 1
         k_obs, k_next, k_pos, k_critic, k_actor = jax.random.split(key, 5)
-        if position is None:
-            actor_due, target_due, curl_due = (due(step, c.actor_update_every), due(step, c.target_update_every),
-                                               due(step, c.curl_update_every))
-        else:
-            actor_due = (position + 1) % c.actor_update_every == 0
-            target_due = (position + 1) % c.target_update_every == 0
-            curl_due = (position + 1) % c.curl_update_every == 0
+        actor_due, target_due, curl_due = (due(step, c.actor_update_every, position),
+                                           due(step, c.target_update_every, position),
+                                           due(step, c.curl_update_every, position))
         size = c.image_size
         obs = random_crop(k_obs, batch["obs"], size)           # also the contrastive anchors
         next_obs = random_crop(k_next, batch["next_obs"], size)

@@ -82,8 +82,12 @@ class SACPolicy(struct.PyTreeNode):
     action_size: int = struct.field(pytree_node=False)
 
 
-def due(step: jax.Array, every: int) -> jax.Array:
-    """Whether a part run every `every` updates is due at update `step` (counted from 1)."""
+def due(step: jax.Array, every: int, position: int | None = None) -> jax.Array | bool:
+    """Whether a part run every `every` updates is due at update `step` (counted from 1). Inside a
+    static block of updates that starts at a multiple of the block size (`blocked_updates`), the
+    update's `position` in it decides, as a Python bool (no cond is traced)."""
+    if position is not None:
+        return (position + 1) % every == 0
     return (step % every) == 0
 
 
@@ -197,11 +201,8 @@ class SAC:
         step = state.step + 1
         keys = update_keys(key)
         batch = augment_batch(config, batch, keys["augment"])
-        if position is None:
-            actor_due, target_due = due(step, config.actor_update_every), due(step, config.target_update_every)
-        else:  # static inside a block that starts at a multiple of the block size
-            actor_due = (position + 1) % config.actor_update_every == 0
-            target_due = (position + 1) % config.target_update_every == 0
+        actor_due = due(step, config.actor_update_every, position)
+        target_due = due(step, config.target_update_every, position)
 
         critic, critic_opt_state, aux, features = self.critic_step(state, batch, keys["critic"])
 
