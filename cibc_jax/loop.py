@@ -155,7 +155,22 @@ def policies(agent, agents, n_seeds: int):
 
 
 def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
-    """A fresh carry: agents, empty buffers (each holding its envs' first frames), reset envs."""
+    """A fresh carry: agents, empty buffers (each holding its envs' first frames), reset envs.
+
+    Built by one compiled program (op by op it compiled ~360 small programs: 18 s of a tiny CPU
+    run's start), and strongly typed: a weakly typed leaf here made the chunk's program differ from
+    a resumed run's (a checkpoint restores strong types), so a resume missed the compilation cache.
+    """
+    return jax.jit(lambda: strongly_typed(_fresh_carry(agent, env, layout, replay_capacity, seed)))()
+
+
+def strongly_typed(tree):
+    """Every weakly typed leaf as a strong one of the same dtype (values unchanged)."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype) if getattr(x, "weak_type", False) else x,
+                        tree)
+
+
+def _fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
     n_seeds, n_train, per_seed_envs = layout.seeds, layout.num_envs, layout.envs_per_seed
     root = jax.random.PRNGKey(seed)
     per_seed = jax.vmap(lambda k: jax.random.split(k, 4))(jax.random.split(root, n_seeds))   # (S, 4, key)
@@ -178,7 +193,7 @@ def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed:
                                       policies(agent, agents, n_seeds)),
                   index=jnp.full((n_seeds, n_cohorts), -1, jnp.int32), restarting=jnp.zeros((n_seeds, n_cohorts), bool),
                   ended=jnp.ones((n_seeds, n_cohorts, n_eval), bool), returns=jnp.zeros((n_seeds, n_cohorts, n_eval)),
-                  results=jnp.full((n_seeds, n_evals), jnp.nan), done=jnp.zeros((n_seeds, n_evals), bool),
+                  results=jnp.full((n_seeds, n_evals), jnp.nan, jnp.float32), done=jnp.zeros((n_seeds, n_evals), bool),
                   video=jnp.zeros((n_seeds, layout.episode_steps + 1) + frames, jnp.uint8),
                   video_index=jnp.full((n_seeds,), -1, jnp.int32))
     if layout.eval_iterations and layout.eval_iterations[0] == 0:  # evaluation 0 runs the initial policy

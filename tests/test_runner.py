@@ -80,6 +80,10 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
                                                                      envs.make(TINY.task, **TINY.env_kwargs())),
                                                       TINY.replay_capacity, TINY.seed))
     at_64, _ = rd.RunDir(out).restore(template, TINY)
+    # A restored carry has the fresh one's types, weak types included, so the resumed run's program
+    # is the fresh run's and hits the compilation cache (a weakly typed leaf once made it recompile).
+    avals = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype, getattr(x, "weak_type", False)), tree)  # noqa: E731
+    assert avals(at_64) == avals(template)
     second = runner.train(TINY, out, resume=True, progress=False, say=lambda _: None)
     assert second.complete
     assert as_logged(first.rows + second.rows) == as_logged(full.rows)
