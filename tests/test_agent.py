@@ -390,9 +390,10 @@ def test_update_under_key_reuse_checking(state, batch):
 def test_agent_learns_a_pixel_bandit():
     """An honest learning check on tests/bandit.py's one-step pixel task (random policy: ~0.3)."""
     cibc = make_cibc(sac=dict(actor_update_every=1, init_temperature=0.01), transfer_every=25, encoder_adv_every=25)
-    s = cibc.init(jax.random.PRNGKey(11), OBS, A)
-    s, metrics = bandit.train(cibc, s, OBS, A, bandit.ends_by_terminal)
+    obs = (24, 24, 9)  # smaller frames than the other tests': 300 updates here are the slow lane's longest wait
+    s = cibc.init(jax.random.PRNGKey(11), obs, A)
+    s, metrics = bandit.train(cibc, s, obs, A, bandit.ends_by_terminal, steps=300)
     assert np.isfinite(np.asarray(metrics["critic_loss"])).all()
-    reward, random_reward = bandit.greedy_and_random_reward(cibc, s, OBS, A, bandit.ends_by_terminal)
+    reward, random_reward = bandit.greedy_and_random_reward(cibc, s, obs, A, bandit.ends_by_terminal)
     assert reward > 0.9, f"learned policy reward {reward:.3f}"
     assert reward > random_reward + 0.3

@@ -198,10 +198,11 @@ def test_cibc_over_curl_takes_the_critics_encoder_as_g_f(state):
 @pytest.mark.slow
 def test_curl_learns_a_pixel_bandit():
     """tests/bandit.py's one-step pixel task (random policy: ~0.3)."""
-    curl = agent.CURL(CURLConfig(hidden_dim=64, feature_dim=16, image_size=SIZE, actor_update_every=1,
+    obs = (24, 24, 9)  # cropped to 16x16: smaller than the other tests' frames, for the slow lane's time
+    curl = agent.CURL(CURLConfig(hidden_dim=64, feature_dim=16, image_size=16, actor_update_every=1,
                                  init_temperature=0.01))
-    s = curl.init(jax.random.PRNGKey(11), OBS, A)
-    s, _ = bandit.train(curl, s, OBS, A, bandit.ends_by_terminal)
-    reward, random_reward = bandit.greedy_and_random_reward(curl, s, OBS, A, bandit.ends_by_terminal)
+    s = curl.init(jax.random.PRNGKey(11), obs, A)
+    s, _ = bandit.train(curl, s, obs, A, bandit.ends_by_terminal)
+    reward, random_reward = bandit.greedy_and_random_reward(curl, s, obs, A, bandit.ends_by_terminal)
     assert reward > 0.9, f"learned policy reward {reward:.3f}"
     assert reward > random_reward + 0.3

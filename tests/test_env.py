@@ -207,18 +207,20 @@ def test_reset_groups_restart_only_their_own_envs(short_env):
     group keeps its episode and its key); a group's reset is one cond of its own."""
     batched = envs.VmapAutoReset(short_env, num_envs=4, groups=[[0, 1], [2, 3]])
     state = jax.jit(batched.reset)(jax.random.PRNGKey(3))
-    step = jax.jit(batched.step)
-    actions = jnp.full((4, 1), 0.5)
-    state = step(state, actions)
+    # One compiled step per wrapper (MJX compiles slowly on CPU): no restart is an all-False one.
     alone = envs.VmapAutoReset(short_env, num_envs=4)
+    step, step_alone = jax.jit(batched.step), jax.jit(alone.step)
+    actions, nobody = jnp.full((4, 1), 0.5), jnp.zeros((4,), bool)
+    state = step(state, actions, nobody)
+    assert np.asarray(state.info["step"]).tolist() == [1, 1, 1, 1]
     restart = jnp.array([False, False, True, False])
-    grouped, single = step(state, actions, restart), jax.jit(alone.step)(state, actions, restart)
-    stepped_only = jax.jit(alone.step)(state, actions)
+    grouped, single = step(state, actions, restart), step_alone(state, actions, restart)
+    stepped_only = step_alone(state, actions, nobody)
     for i in (0, 1, 3):  # not restarted: as if nothing restarted anywhere, key included
         chex.assert_trees_all_equal(jax.tree.map(lambda x: x[i], grouped), jax.tree.map(lambda x: x[i], stepped_only))
     chex.assert_trees_all_equal(jax.tree.map(lambda x: x[2], grouped), jax.tree.map(lambda x: x[2], single))
     assert np.asarray(grouped.info["step"]).tolist() == [2, 2, 0, 2]
-    conds = lambda b: str(jax.make_jaxpr(b.step)(state, actions, restart)).count("cond[")  # noqa: E731
-    assert conds(batched) == conds(alone) + 1
+    conds = lambda f: str(jax.make_jaxpr(f)(state, actions, restart)).count("cond[")  # noqa: E731
+    assert conds(batched.step) == conds(alone.step) + 1
     with pytest.raises(ValueError, match="disjoint"):
         envs.VmapAutoReset(short_env, num_envs=4, groups=[[0, 1], [1, 2, 3]])
