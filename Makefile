@@ -11,7 +11,7 @@ TASK   ?= walker_walk
 ARGS   ?=
 # Two pytest workers: XLA compiles on one core, and the tests are mostly compiling.
 WORKERS ?= 2
-PYTEST  = $(PY) -m pytest -q -n $(WORKERS) --dist loadfile tests
+PYTEST  = $(PY) -m pytest -q -n $(WORKERS) --dist loadfile --no-loadscope-reorder tests
 
 .PHONY: help setup test test-fast test-sharding-py311 train evaluate bench bench-env bench-update bench-seeds bench-train clean
 
