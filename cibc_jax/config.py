@@ -82,7 +82,7 @@ class SACConfig:
     # Options.
     augment: Literal["none", "shift"] = _f("none", "image augmentation of replay batches: none or DrQ's random shift")
     shift_pad: int = _f(4, "random-shift padding in pixels (DrQ)")
-    conv_impl: Literal["xla", "patches"] = _f("xla", "encoder convs: 'xla' (cuDNN on GPUs) or 'patches' (patch extraction + matmul: vmapped seeds share one batched matmul)")
+    conv_impl: Literal["xla", "seedwise", "patches"] = _f("xla", "encoder convs: 'xla' (cuDNN on GPUs), 'seedwise' (the same convs, one plain conv per seed under --seed-loop vmap instead of a grouped conv) or 'patches' (patch extraction + matmul: vmapped seeds share one batched matmul)")
     compute_dtype: Literal["float32", "bfloat16"] = _f("float32", "dtype of convs and matmuls (params, losses and optimiser states stay float32)")
 
     def __post_init__(self):

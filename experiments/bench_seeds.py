@@ -2,11 +2,12 @@
 and the replay sampler's cost.
 
     python experiments/bench_seeds.py [--seeds 5] [--batch 512] [--dtypes bfloat16]
-        [--forms map/xla vmap/xla vmap/patches]
+        [--forms map/xla vmap/xla vmap/seedwise vmap/patches] [--profile DIR]
 
 `map` runs the single-seed program once per seed (`lax.map`); `vmap` batches the seeds,
-which turns every `xla` conv into a grouped conv (one group per seed), while `patches`
-convs (patch extraction + matmul, `SACConfig.conv_impl`) vmap into batched matmuls.
+which turns every `xla` conv into a grouped conv (one group per seed), `seedwise` convs stay
+one plain conv per seed (`networks.conv`), and `patches` convs (patch extraction + matmul,
+`SACConfig.conv_impl`) vmap into batched matmuls.
 One timed call is a jitted `lax.scan` over `transfer_every` updates (the full schedule,
 like bench_update.py); 1 seed with the same form is timed too, for the ratio S seeds / 1.
 The sampler rows time drawing `batch` transitions per seed from buffers of `--capacity`
@@ -28,7 +29,11 @@ def parse_args(argv=None):
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--batch", type=int, default=512)
     p.add_argument("--dtypes", nargs="+", default=["bfloat16"], choices=["float32", "bfloat16"])
-    p.add_argument("--forms", nargs="+", default=["map/xla", "vmap/xla", "vmap/patches"])
+    p.add_argument("--forms", nargs="+", default=["map/xla", "vmap/xla", "vmap/seedwise", "vmap/patches"])
+    p.add_argument("--seed-counts", nargs="+", type=int, default=None,
+                   help="seed counts per form (default: 1 and --seeds)")
+    p.add_argument("--profile", default=None,
+                   help="also trace one timed call of each form and seed count into DIR/<form>_S<seeds>")
     p.add_argument("--size", type=int, default=84)
     p.add_argument("--capacity", type=int, default=100_000)
     p.add_argument("--repeats", type=int, default=3)
@@ -79,7 +84,7 @@ def main(argv=None):
             cibc = agent.CIBC(agent.SAC(agent.SACConfig(hidden_dim=args.hidden_dim, compute_dtype=dtype,
                                                         conv_impl=conv)), agent.CIBCConfig())
             cycle = cibc.config.transfer_every
-            for s in sorted({1, args.seeds}):
+            for s in sorted(set(args.seed_counts or {1, args.seeds})):
                 states = seeds.init_seeds(cibc, jax.random.split(jax.random.PRNGKey(1), s), obs_shape, a)
                 batches = batches_for(s)
                 run = jax.jit(update_cycle(loop, cibc, s, cycle))
@@ -89,6 +94,10 @@ def main(argv=None):
                                  ms_per_update_all_seeds=ms, ms_per_seed=ms / s, compile_plus_first_s=first))
                 print(f"update {form:13s} {dtype:9s} S={s} B={b}: {ms:8.3f} ms for all seeds "
                       f"({ms / s:.3f} ms/seed; compile {first:.0f}s)", flush=True)
+                if args.profile:
+                    trace = os.path.join(args.profile, f"{form.replace('/', '_')}_S{s}")
+                    with jax.profiler.trace(trace, create_perfetto_trace=True):
+                        jax.block_until_ready(run(states, batches, jax.random.PRNGKey(3)))
                 timing.save(args.out, dict(seeds=args.seeds, batch=b, rows=rows))
     if args.no_sampler:
         return

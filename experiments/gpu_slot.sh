@@ -6,6 +6,8 @@
 #
 # Start it detached (`.whl/detach.sh NAME SECONDS -- bash experiments/gpu_slot.sh RES`) and copy
 # RES out at the end of every command (`experiments/gpu_pack.sh RES OUT`). Steps:
+#   seeds    bench_seeds: ms per update of 1 and 5 seeds by seed loop and conv form, each profiled
+#   conv     bench_conv: the encoder's convs alone, by layer and form
 #   update   bench_update of this checkout: ms/update at B=512 bf16, SAC base and full CIBC
 #   train    a real walker_walk run (TRAIN_ARGS; default 1 seed x 20 envs, 40k frames, bf16),
 #            then run_summary's breakdown and the curve (partial if the slot ends first)
@@ -22,7 +24,8 @@ mkdir -p "$res"; res=$(cd "$res" && pwd)   # absolute: steps change directory
 export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-$PWD/.jax_cache_gpu}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
 here=$(cd "$(dirname "$0")" && pwd)
-quiet() { grep -v -i "failed to import warp" || true; }
+# --line-buffered: a step cut by the slot's end still leaves its lines in its .txt.
+quiet() { grep --line-buffered -v -i "failed to import warp" || true; }
 stamp() { echo "== $(date -u +%T) $*" | tee -a "$res/slot.log"; }
 stamp "slot start: ${STEPS:=update train before stages drq}"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >> "$res/slot.log" 2>&1
@@ -30,6 +33,20 @@ python3 -c 'import jax, flax, optax, mujoco; print("jax", jax.__version__, jax.d
 "flax", flax.__version__, "optax", optax.__version__, "mujoco", mujoco.__version__)' >> "$res/slot.log" 2>&1
 ls "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | wc -l | sed 's/^/compilation cache entries at start: /' >> "$res/slot.log"
 
+step_seeds() {
+  # One seed alone first (the one-seed target), then the seed-batched candidates at 5 seeds.
+  timeout ${SEEDS_SECONDS:-300} python3 "$here/bench_seeds.py" --seeds 5 --seed-counts 1 --forms map/xla \
+    --no-sampler --profile /tmp/prof_seeds --out "$res/seeds_1.json" 2>&1 | quiet | tee "$res/seeds.txt"
+  timeout ${SEEDS_SECONDS:-300} python3 "$here/bench_seeds.py" --seeds 5 --seed-counts 5 \
+    --forms ${SEEDS_FORMS:-vmap/seedwise map/xla vmap/xla} --no-sampler --profile /tmp/prof_seeds \
+    --out "$res/seeds_5.json" 2>&1 | quiet | tee -a "$res/seeds.txt"
+  for d in /tmp/prof_seeds/*; do
+    echo "== $(basename "$d")"; python3 "$here/profile_summary.py" "$d" --top 40
+  done > "$res/seeds_profile.txt" 2>&1
+}
+step_conv() {
+  timeout ${CONV_SECONDS:-150} python3 "$here/bench_conv.py" --out "$res/conv.json" 2>&1 | quiet | tee "$res/conv.txt"
+}
 step_update() {
   timeout ${UPDATE_SECONDS:-200} python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 \
     --variants baseline full --out "$res/update_after.json" 2>&1 | quiet | tee "$res/update_after.txt"
@@ -56,7 +73,7 @@ step_train() {
 }
 step_stages() {
   timeout ${STAGES_SECONDS:-300} python3 "$here/bench_train.py" --bf16 --iterations 20 --mode time \
-    --configs ${CONFIGS:-1x20} ${PROFILE---profile /tmp/cibc_profile} --out "$res/bench_train.json" 2>&1 | quiet \
+    --configs ${CONFIGS:-1x20} ${STAGES_ARGS:-} ${PROFILE---profile /tmp/cibc_profile} --out "$res/bench_train.json" 2>&1 | quiet \
     | tee "$res/bench_train.txt"
   [ -d /tmp/cibc_profile ] && python3 "$here/profile_summary.py" /tmp/cibc_profile --top 30 > "$res/profile.txt" 2>&1
 }

@@ -1,4 +1,6 @@
 """Seeds on one device (map / vmap) and over devices: independence, equality with one seed alone."""
+import re
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -45,11 +47,15 @@ def test_vmap_gives_independent_agents_and_keeps_conds(states, batches):
 
 
 @pytest.mark.slow
-def test_map_equals_each_seed_alone_without_grouped_convs(states, batches):
+@pytest.mark.parametrize("kind,conv", [("map", "xla"), ("vmap", "seedwise")])
+def test_seed_loop_equals_each_seed_alone(states, batches, kind, conv):
     # CIBC's steps after update 5: within these 3 updates the comparison is to float rounding (an
     # adversarial step's first Adam step would magnify that: test_agent's update_many test).
-    late = make_cibc(transfer_every=5, encoder_adv_every=5)
-    mapped, alone_update = jax.jit(seeds.update_seeds("map", late)), jax.jit(late.update)
+    # vmap with seedwise convs is the seed-batched program: every seed's update is the one-seed
+    # program's (the parameters are the same modules', so the states are shared).
+    late = make_cibc(sac=dict(conv_impl=conv), transfer_every=5, encoder_adv_every=5)
+    mapped = jax.jit(seeds.update_seeds(kind, late))
+    alone_update = jax.jit(make_cibc(transfer_every=5, encoder_adv_every=5).update)
     new = states
     for i in range(3):
         new, metrics = mapped(new, batches, jax.random.split(jax.random.PRNGKey(10 + i), 2))
@@ -68,6 +74,10 @@ def test_map_equals_each_seed_alone_without_grouped_convs(states, batches):
         other = jax.tree.map(lambda x: x[1 - seed], new.base.critic["encoder"])
         assert max(jax.tree.leaves(jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))),
                                                 other, alone.base.critic["encoder"]))) > 0.05
+    if kind == "vmap":
+        hlo = mapped.lower(states, batches, jax.random.split(jax.random.PRNGKey(4), 2)).as_text()
+        assert "batch_group_count = 1" in hlo and not re.search(r"(feature|batch)_group_count = [2-9]", hlo)
+        return
     keys = jax.random.split(jax.random.PRNGKey(4), 2)
     mapped_jaxpr = str(jax.make_jaxpr(seeds.update_seeds("map", CIBC))(states, batches, keys))
     vmapped_jaxpr = str(jax.make_jaxpr(seeds.update_seeds("vmap", CIBC))(states, batches, keys))

@@ -5,6 +5,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from cibc_jax.networks.conv import make_conv
+
 
 class PatchConv(nn.Module):
     """A VALID conv written as patch extraction + one matmul, with `nn.Conv`'s parameters
@@ -40,7 +42,8 @@ class Encoder(nn.Module):
     are taken as they are. 4 conv layers 3x3 with 32 channels, strides 2,1,1,1, VALID
     padding, ReLU; then flatten, Dense(feature_dim), LayerNorm, tanh. Convs and the Dense
     run in `dtype` (bf16 for mixed precision); parameters, LayerNorm and the output are float32.
-    `conv="patches"` computes the same convs as patches + matmul (`PatchConv`).
+    `conv="patches"` computes the same convs as patches + matmul (`PatchConv`); `conv="seedwise"`
+    as one plain conv per seed when seeds are vmapped (`networks.conv.SeedwiseConv`).
     """
     num_filters: int = 32
     num_layers: int = 4
@@ -58,8 +61,7 @@ class Encoder(nn.Module):
             if self.conv == "patches":
                 x = PatchConv(self.num_filters, (3, 3), strides, dtype=self.dtype, name=f"conv{i}")(x)
             else:
-                x = nn.Conv(self.num_filters, (3, 3), strides=strides, padding="VALID", dtype=self.dtype,
-                            name=f"conv{i}")(x)
+                x = make_conv(self.conv, self.num_filters, strides, "VALID", self.dtype, name=f"conv{i}")(x)
             x = nn.relu(x)
         x = x.reshape((x.shape[0], -1))
         x = nn.Dense(self.feature_dim, dtype=self.dtype, name="fc")(x).astype(jnp.float32)

@@ -4,6 +4,8 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
+from cibc_jax.networks.conv import make_conv
+
 
 class TransferNet(nn.Module):
     """Image (..., H, W, C) -> feature map of the same shape.
@@ -14,6 +16,7 @@ class TransferNet(nn.Module):
     channels: int = 32
     num_layers: int = 3
     dtype: jnp.dtype = jnp.float32
+    conv: str = "xla"  # or "seedwise": one plain conv per seed under vmap (networks.conv)
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -21,6 +24,6 @@ class TransferNet(nn.Module):
         batch_shape = x.shape[:-3]
         y = x.reshape((-1,) + x.shape[-3:]).astype(self.dtype)
         for i in range(self.num_layers - 1):
-            y = nn.relu(nn.Conv(self.channels, (3, 3), padding="SAME", dtype=self.dtype, name=f"conv{i}")(y))
-        y = nn.Conv(out_channels, (3, 3), padding="SAME", dtype=self.dtype, name=f"conv{self.num_layers - 1}")(y)
+            y = nn.relu(make_conv(self.conv, self.channels, (1, 1), "SAME", self.dtype, name=f"conv{i}")(y))
+        y = make_conv(self.conv, out_channels, (1, 1), "SAME", self.dtype, name=f"conv{self.num_layers - 1}")(y)
         return y.astype(jnp.float32).reshape(batch_shape + y.shape[-3:])
