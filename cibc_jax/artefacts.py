@@ -36,16 +36,22 @@ def band_label(seeds: int) -> str:
 
 
 def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None = None, title: str = "",
-              references: dict[str, float] | None = None) -> list[str]:
+              references: dict[str, float] | None = None, bands: dict | None = None) -> list[str]:
     """Overlay the eval curves (mean and 95% CI over seeds) of several runs, with dashed horizontal
-    `references` (label -> return, e.g. a random policy); returns the runs left out because they
-    have no evaluation yet."""
+    `references` (label -> return, e.g. a random policy) and grey reference `bands` (label ->
+    (frames, mean, half-width), e.g. a published curve); returns the runs left out because they
+    have no evaluation yet. The x axis ends at the runs' last frame where they have any."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    skipped, seed_counts = [], set()
+    skipped, seed_counts, last = [], set(), 0
+    for label, (frames, mean, half) in (bands or {}).items():
+        frames, mean, half = (np.asarray(v, float) for v in (frames, mean, half))
+        ax.fill_between(frames, np.clip(mean - half, *RETURN_RANGE), np.clip(mean + half, *RETURN_RANGE),
+                        color="gray", alpha=0.18, linewidth=0)
+        ax.plot(frames, mean, color="gray", linestyle=":", linewidth=1.2, label=label)
     for i, run in enumerate(run_dirs):
         frames, returns = rd.eval_curve(run)
         if len(frames) == 0:
@@ -61,6 +67,9 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
             ax.errorbar(frames, mean, yerr=[mean - low, high - mean], color=line.get_color(), capsize=3)
         ax.fill_between(frames, low, high, alpha=0.25, color=line.get_color())
         seed_counts.add(n)
+        last = max(last, float(np.max(frames)))
+    if bands and last:  # a published band runs to 1M frames; show it over the runs' span (and a bit)
+        ax.set_xlim(0, last * 1.05)
     for label, value in (references or {}).items():
         ax.axhline(value, linestyle="--", color="gray", linewidth=1)
         ax.annotate(label, (0, value), xycoords=("axes fraction", "data"), fontsize=7, color="gray",

@@ -41,6 +41,40 @@ PUBLISHED = {
 VARIANTS = ("full", "no-style", "no-content", "sac base")  # the paper's Figure 4 ablation (its "SAC-AE" bar: the base alone)
 FRAMES = (100_000, 500_000)
 
+# DrQ-v2's own per-seed curves (facebookresearch/drqv2 `curves/`, MIT; results/published/drqv2/README.md).
+DRQV2_DIR = os.path.join("published", "drqv2")
+DRQV2_NAMES = {"cup_catch": "ball_in_cup_catch"}   # theirs -> ours; every other file is dmc_<our task>.csv
+DRQV2_SOURCE = ("DrQ-v2 (Yarats et al. 2021, facebookresearch/drqv2's published per-seed curves): mean ± "
+                "the same Student-t 95% interval over its seeds as ours, n = its seeds")
+
+
+def published_drqv2(root: str) -> dict:
+    """{our task: {frames: returns per seed}} from DrQ-v2's CSVs under `root/published/drqv2`."""
+    import csv
+    import glob
+
+    curves = {}
+    for path in sorted(glob.glob(os.path.join(root, DRQV2_DIR, "dmc_*.csv"))):
+        theirs = os.path.basename(path)[len("dmc_"):-len(".csv")]
+        by_frames = curves.setdefault(DRQV2_NAMES.get(theirs, theirs), {})
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                by_frames.setdefault(int(float(row["frame"])), []).append(float(row["episode_reward"]))
+    return curves
+
+
+def drqv2_band(curve: dict) -> tuple:
+    """(frames, mean, half-width) of a published curve, for `artefacts.plot_runs`'s bands."""
+    from cibc_jax.artefacts import mean_and_ci
+
+    frames = sorted(curve)
+    width = max(len(curve[f]) for f in frames)
+    returns = np.full((len(frames), width), np.nan)
+    for i, f in enumerate(frames):
+        returns[i, :len(curve[f])] = curve[f]
+    mean, half = mean_and_ci(returns)
+    return np.asarray(frames), mean, half
+
 
 def variant_of(cfg: dict) -> str:
     """The paper's names on SAC (full CIBC, the no-style / no-content ablations, 'sac base' = the base
@@ -126,25 +160,42 @@ def groups(records: list[Record]) -> dict:
     return out
 
 
-def gpu_table(records: list[Record]) -> list[str]:
+def columns(records: list[Record]) -> list[str]:
+    """Our columns: the paper's four on SAC, then any other base (DrQ-v2, CURL, with or without CIBC) recorded."""
+    return list(VARIANTS) + sorted({r.variant for r in records} - set(VARIANTS))
+
+
+def column_title(variant: str) -> str:
+    if variant == "sac base":
+        return "SAC base, no CIBC"
+    return f"CIBC {variant}" if variant in VARIANTS else {"drqv2": "our DrQ-v2", "curl": "our CURL"}.get(
+        variant, f"our {variant.replace('drqv2', 'DrQ-v2').replace('curl', 'CURL').replace('+cibc', ' + CIBC')}")
+
+
+def gpu_table(records: list[Record], drqv2: dict | None = None) -> list[str]:
+    drqv2 = drqv2 or {}
+    ours_columns = columns(records)
     lines = []
     for frames in FRAMES:
         lines += [f"### {frames // 1000}k frames", "",
-                  "| task | setting | " + " | ".join(f"CIBC {v}" if v != "sac base" else "SAC base, no CIBC" for v in VARIANTS) + " | CURL (published) | "
-                  "SAC+AE (published) |", "|---" * (4 + len(VARIANTS)) + "|"]
+                  "| task | setting | " + " | ".join(column_title(v) for v in ours_columns)
+                  + " | DrQ-v2 (published) | CURL (published) | SAC+AE (published) |",
+                  "|---" * (5 + len(ours_columns)) + "|"]
         grouped = groups(records)
         keys = sorted({(t, s) for (t, s), by in grouped.items()
                        if any(pooled(rs, frames).size for rs in by.values())}
-                      | {(t, "—") for (t, f) in PUBLISHED if f == frames})
+                      | {(t, "—") for (t, f) in PUBLISHED if f == frames}
+                      | {(t, "—") for t, curve in drqv2.items() if frames in curve})
         for task, setting in keys:
             by_variant = grouped.get((task, setting), {})
             if setting == "—" and any(t == task and s != "—" for t, s in keys):
                 continue  # the task has records; their row carries the published numbers
-            ours = [cell(pooled(by_variant.get(v, []), frames)) for v in VARIANTS]
+            ours = [cell(pooled(by_variant.get(v, []), frames)) for v in ours_columns]
             published = PUBLISHED.get((task, frames), {})
             theirs = [f"{m} ± {s}" if (m, s) != (None, None) else "—"
                       for m, s in (published.get(k, (None, None)) for k in ("CURL", "SAC+AE"))]
-            lines.append(f"| {task} | {setting} | " + " | ".join(ours + theirs) + " |")
+            drq = cell(np.asarray(drqv2.get(task, {}).get(frames, []), float))
+            lines.append(f"| {task} | {setting} | " + " | ".join(ours + [drq] + theirs) + " |")
         lines.append("")
     return lines
 
@@ -165,6 +216,7 @@ def build(root: str, out: str, plots: str | None) -> str:
     from cibc_jax import artefacts
 
     records = find_records(root)
+    drqv2 = published_drqv2(root)
     gpu = [r for r in records if not r.cpu]
     cpu = [r for r in records if r.cpu]
     lines = ["# Results", "",
@@ -172,15 +224,21 @@ def build(root: str, out: str, plots: str | None) -> str:
              "do not edit by hand.", "",
              "Ours: mean eval return (10 deterministic episodes per seed) at exactly the given frames, ± the "
              "half-width of a Student-t 95% confidence interval over seeds, n = seeds. Published: "
-             f"{PUBLISHED_SOURCE} — a standard deviation, not an interval.", "",
-             "## GPU runs", ""]
+             f"{PUBLISHED_SOURCE} — a standard deviation, not an interval. {DRQV2_SOURCE}.", ""]
+    if drqv2:
+        from cibc_jax import envs
+        missing = sorted(set(envs.TASKS) - set(drqv2))
+        lines += [f"DrQ-v2's curves cover {len(set(envs.TASKS) & set(drqv2))} of our {len(envs.TASKS)} tasks "
+                  f"({'none missing' if not missing else 'missing: ' + ', '.join(missing)}; its `cup_catch` is "
+                  "our ball_in_cup_catch); each task's curve below shows them as a grey band.", ""]
+    lines += ["## GPU runs", ""]
     if gpu:
         devices = sorted({r.device for r in gpu if r.device})
         if devices:
             lines += [f"Devices: {', '.join(devices)}.", ""]
     else:
         lines += ["No GPU run has been recorded yet: every row below holds only the published numbers.", ""]
-    lines += gpu_table(gpu)
+    lines += gpu_table(gpu, drqv2)
     lines += ["## CPU-scale learning check", "",
               "A small set-up trained on a CPU to show that the loop learns at all (reward, termination and "
               "replay plumbing), against a uniformly random policy on the same task and settings. "
@@ -200,9 +258,13 @@ def build(root: str, out: str, plots: str | None) -> str:
             name = f"{task}{'_cpu' if cpu_scale else ''}.png"
             rnd = random_policy(root, task, cpu_scale)
             references = {"random policy": rnd["mean"]} if rnd else {}
+            curve = drqv2.get(task) if not cpu_scale else None
+            bands = {f"DrQ-v2, published ({max(len(v) for v in curve.values())} seeds)": drqv2_band(curve)} \
+                if curve else {}
             artefacts.plot_runs([r.path for r in rs], os.path.join(plots, name),
                                 labels=[f"{r.variant} ({r.setting})" for r in rs],
-                                title=f"{task}{' (CPU-scale)' if cpu_scale else ''}", references=references)
+                                title=f"{task}{' (CPU-scale)' if cpu_scale else ''}", references=references,
+                                bands=bands)
             lines.append(f"![{task}]({os.path.relpath(os.path.join(plots, name), os.path.dirname(out) or '.')})")
     text = "\n".join(lines) + "\n"
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)

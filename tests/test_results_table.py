@@ -63,3 +63,45 @@ def test_variant_names_follow_the_ablation_flags():
     assert results_table.variant_of({"agent": {"name": "drqv2"}, "cibc": {"style": True, "content": True}}) == "drqv2+cibc"
     assert results_table.variant_of({"agent": {"name": "sac"}, "cibc": {"style": False, "content": True}}) == "no-style"
     assert results_table.variant_of({}) == "full"
+
+
+def _drqv2_csv(path, task, rows):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(",agent,task,seed,frame,episode_reward,hour\n")
+        for i, (seed, frame, ret) in enumerate(rows):
+            f.write(f"{i},DrQ-v2,{task},{seed},{frame},{ret},0.1\n")
+
+
+def test_drqv2_published_curves_sit_beside_ours_with_a_t_interval(tmp_path):
+    root = tmp_path / "results"
+    pub = root / "published" / "drqv2"
+    _drqv2_csv(str(pub / "dmc_walker_walk.csv"), "walker_walk",
+               [(s, f, r) for s, base in ((1, 100.0), (2, 200.0), (3, 300.0))
+                for f, r in ((0, 20.0), (100000, base), (500000, base * 3))])
+    _drqv2_csv(str(pub / "dmc_cup_catch.csv"), "cup_catch", [(1, 100000, 500.0), (2, 100000, 700.0)])
+    _record(str(root / "walker_walk" / "full"), "walker_walk", {0: [25.0, 30.0], 100_000: [150.0, 170.0]})
+    drq = root / "walker_walk" / "drqv2"
+    _record(str(drq), "walker_walk", {100_000: [180.0, 220.0]})
+    cfg = json.loads((drq / "config.json").read_text())
+    (drq / "config.json").write_text(json.dumps({**cfg, "agent": {"name": "drqv2", "compute_dtype": "bfloat16"},
+                                                 "cibc": None}))
+    text = results_table.build(str(root), str(tmp_path / "RESULTS.md"), str(tmp_path / "plots"))
+    at_100k = text[text.index("### 100k"):text.index("### 500k")]
+    header = [line for line in at_100k.splitlines() if line.startswith("| task")][0]
+    assert "our DrQ-v2" in header and "DrQ-v2 (published)" in header
+    [row] = [line for line in at_100k.splitlines() if line.startswith("| walker_walk")]
+    from scipy import stats
+    half = stats.t.ppf(0.975, 2) * 100.0 / np.sqrt(3)     # 100, 200, 300: s = 100
+    assert f"200 ± {half:.0f} (n=3)" in row               # DrQ-v2's published seeds at exactly 100k
+    assert "200 ± " in row and "160 ± " in row             # our DrQ-v2 (180, 220) and CIBC (150, 170)
+    [cup] = [line for line in at_100k.splitlines() if line.startswith("| ball_in_cup_catch")]
+    assert "600 ± " in cup and "(n=2)" in cup             # cup_catch is ours ball_in_cup_catch
+    at_500k = text[text.index("### 500k"):text.index("## CPU-scale")]
+    assert f"600 ± {3 * half:.0f} (n=3)" in at_500k
+    assert "cover 2 of our 19 tasks" in text and "missing: ball_in_cup_catch" not in text and "missing: " in text
+    frames, mean, ci = results_table.drqv2_band(results_table.published_drqv2(str(root))["walker_walk"])
+    np.testing.assert_allclose(frames, [0, 100000, 500000])
+    np.testing.assert_allclose(mean, [20.0, 200.0, 600.0])
+    np.testing.assert_allclose(ci, [0.0, half, 3 * half], atol=1e-9)
+    assert os.path.getsize(tmp_path / "plots" / "walker_walk.png") > 0
