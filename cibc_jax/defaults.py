@@ -12,8 +12,9 @@ import dataclasses
 from cibc_jax.config import AGENT_CONFIGS, CIBCConfig, TrainConfig
 
 # CURL (Laskin et al. 2020), hyperparameter table: learning rate of f_theta, pi_psi, Q_phi 2e-4 for
-# cheetah, run, 1e-3 otherwise; batch 512 for cheetah, 128 otherwise; observations rendered at
-# 100x100 and cropped to 84x84. SAC here is CIBC's base with CURL's settings (batch 512 throughout,
+# cheetah, run, 1e-3 otherwise; observations rendered at 100x100 and cropped to 84x84. The table's
+# batch (512 for cheetah, 128 otherwise) is not what its final runs used: its author says they ran
+# batch 512 (MishaLaskin/curl issue #15), so 512 throughout. SAC here is CIBC's base with CURL's settings (batch 512 throughout,
 # no crop: the CIBC paper's setting as this project read it, docs/DESIGN.md).
 CURL_SLOW_TASKS = ("cheetah_run",)
 
@@ -41,7 +42,7 @@ def agent_overrides(agent: str, task: str) -> dict:
 def train_overrides(agent: str, task: str) -> dict:
     """Fields of TrainConfig that differ from its dataclass defaults for this agent and task."""
     if agent == "curl":
-        return dict(batch_size=512 if task in CURL_SLOW_TASKS else 128, height=100, width=100)
+        return dict(batch_size=512, height=100, width=100)
     if agent == "drqv2":
         # 4000 seed frames at action repeat 2 (uniform actions, no updates); one update every 2 agent steps.
         return dict(batch_size=512 if task.startswith("walker_") else 256,

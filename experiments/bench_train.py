@@ -79,10 +79,12 @@ def cost_rows(args) -> list[dict]:
                  action=jax.random.uniform(k[2], (b, env.action_size), minval=-1, maxval=1),
                  reward=jax.random.uniform(k[3], (b,)), terminal=jnp.zeros((b,)))
     key = jax.random.PRNGKey(2)
-    features = jnp.zeros((b, cfg.agent.feature_dim))
     images = batch["obs"].astype(jnp.float32) / 255
     base = agent.base
     m, losses = base.parts(env.action_size)
+    # What the actor step reads: the critic step's conv features of obs (a value, as in the update).
+    features = jax.eval_shape(losses.convs, state.base.critic["encoder"], batch["obs"])
+    features = jnp.zeros(features.shape, features.dtype)
 
     parts = {
         "critic": lambda s, bb, kk: base.critic_step(s.base, bb, kk),

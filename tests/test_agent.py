@@ -89,9 +89,10 @@ def test_act_shapes_and_bounds(state, batch):
     det = CIBC.act(policy, batch["obs"][0], jax.random.PRNGKey(1), deterministic=True)
     chex.assert_shape(det, (A,))
     chex.assert_trees_all_close(det, CIBC.act(policy, batch["obs"][0], jax.random.PRNGKey(2), True))
-    # What acting reads is the encoder and the actor only (evaluation copies just this).
-    assert agent.count_params(policy) == (agent.count_params(state.base.critic["encoder"])
-                                          + agent.count_params(state.base.actor))
+    # What acting reads is the critic's convs and the actor (with its own head) only: evaluation copies just this.
+    convs = {k: v for k, v in state.base.critic["encoder"].items() if k.startswith("conv")}
+    assert set(policy.encoder) == set(convs) and set(state.base.actor) == {"head", "mlp"}
+    assert agent.count_params(policy) == agent.count_params(convs) + agent.count_params(state.base.actor)
 
 
 def _style_args(state, batch):
@@ -208,29 +209,29 @@ def test_actor_loss_gradients_into_the_encoder_are_exactly_zero(state, batch):
     _, losses = _sac_parts(state)
     base = state.base
 
-    def through_encoder(critic):  # the actor's features come from the critic's encoder
-        features = losses.encode(critic["encoder"], batch["obs"])
+    def through_encoder(critic):  # the actor's conv features come from the critic's convs
+        features = losses.convs(critic["encoder"], batch["obs"])
         return losses.actor_loss(base.actor, critic, base.log_alpha, features, jax.random.PRNGKey(9))[0]
 
     grads = jax.grad(through_encoder)(base.critic)
     for leaf in jax.tree.leaves(grads["encoder"]):
         assert not jnp.any(leaf != 0)
-    features = losses.encode(base.critic["encoder"], batch["obs"])
+    features = losses.convs(base.critic["encoder"], batch["obs"])
     actor_grads = jax.grad(lambda p: losses.actor_loss(p, base.critic, base.log_alpha, features,
                                                        jax.random.PRNGKey(9))[0])(base.actor)
     assert any(float(jnp.abs(g).sum()) > 0 for g in jax.tree.leaves(actor_grads))
 
 
 def test_the_actor_step_reuses_the_critic_steps_features(batch):
-    """DrQ-v2's reuse: the actor trains on the critic step's stop-gradient features of `obs`
-    (the encoder before this update's critic step), so `obs` is encoded once per update."""
+    """DrQ-v2's reuse: the actor trains on the critic step's stop-gradient conv features of `obs`
+    (the convs before this update's critic step), so `obs` is encoded once per update."""
     sac = CIBC.base
     s = sac.init(jax.random.PRNGKey(0), OBS, A)
     s = s.replace(step=jnp.int32(sac.config.actor_update_every - 1))  # the next update runs the actor
     new, _ = sac.update(s, batch, jax.random.PRNGKey(4))
     m, losses = sac.parts(A)
     keys = sac_lib.update_keys(jax.random.PRNGKey(4))
-    features = losses.encode(s.critic["encoder"], batch["obs"])
+    features = losses.convs(s.critic["encoder"], batch["obs"])
     by_hand = sac_lib.actor_update(m, losses, s, new.critic, features, keys["actor"])[0]
     chex.assert_trees_all_close(new.actor, by_hand, rtol=1e-5, atol=1e-6)
     convs = str(jax.make_jaxpr(lambda c, f: sac_lib.actor_update(m, losses, s, c, f, keys["actor"]))(
@@ -259,7 +260,10 @@ def test_update_many_equals_updates_one_by_one(batch, every):
         one, m = jax.jit(cibc.update)(one, jax.tree.map(lambda x: x[i], batches), keys[i])
         chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], metrics), m, **tolerance)
     if every == 5:
-        chex.assert_trees_all_close(many, one, rtol=1e-5, atol=1e-6)
+        # The actor's own head (2,592 x 50 inputs here) has gradients near 1e-8 too: Adam's first step
+        # lifts their rounding to ~1e-5 on a handful of entries (measured 7.9e-6 on 2 of 129,600); a
+        # step out of schedule would move every entry by ~1e-3.
+        chex.assert_trees_all_close(many, one, rtol=1e-5, atol=5e-5)
     assert metrics["counts"]["actor_loss"].tolist() == [0, 1, 0, 1]
     assert metrics["counts"]["style_infonce"].tolist() == ([0, 0, 1, 0] if every == 3 else [0, 0, 0, 0])
     # Inside blocks of two the actor/target parts are static: fewer conds than one update each.

@@ -52,7 +52,8 @@ def test_new_runs_start_from_the_per_task_reference_settings():
 def test_each_agent_starts_from_its_references_settings():
     """--agent drqv2: drqv2's cfgs (walker: easy, 1-step returns, batch 512; 4000 seed frames at
     action repeat 2; one update every 2 steps); --agent curl: CURL's table (100 px renders cropped to
-    84, batch 128, cheetah 2e-4 and batch 512). CIBC is off for them unless --cibc."""
+    84, cheetah 2e-4) with its final runs' batch 512 (MishaLaskin/curl issue #15). CIBC is off for
+    them unless --cibc."""
     parse = lambda argv: cli.config_from_flags(vars(cli.build_parser().parse_args(argv)))  # noqa: E731
     drq = parse(["--agent", "drqv2"])
     assert drq.cibc is None and drq.agent == DrQV2Config(std_steps=100_000, n_step=1)
@@ -61,7 +62,7 @@ def test_each_agent_starts_from_its_references_settings():
     run = parse(["--agent", "drqv2", "--task", "quadruped_run"])
     assert (run.agent.std_steps, run.agent.n_step, run.batch_size, run.replay_capacity) == (500_000, 3, 256, 100_000)
     curl = parse(["--agent", "curl"])
-    assert curl.cibc is None and (curl.height, curl.width, curl.batch_size) == (100, 100, 128)
+    assert curl.cibc is None and (curl.height, curl.width, curl.batch_size) == (100, 100, 512)
     assert curl.agent == CURLConfig()
     cheetah = parse(["--agent", "curl", "--task", "cheetah_run"])
     assert cheetah.batch_size == 512 and cheetah.agent.encoder_lr == cheetah.agent.critic_lr == 2e-4

@@ -61,14 +61,15 @@ def test_parameter_counts_equal_the_reference_layers():
 def test_center_and_random_crops():
     images = jnp.arange(2 * 6 * 6 * 1, dtype=jnp.int32).reshape(2, 6, 6, 1)
     np.testing.assert_array_equal(center_crop(images, 4), images[:, 1:5, 1:5])
-    crops = random_crop(jax.random.PRNGKey(0), jnp.tile(images, (8, 1, 1, 1)), 4)
-    chex.assert_shape(crops, (16, 4, 4, 1))
-    for img, crop in zip(np.asarray(jnp.tile(images, (8, 1, 1, 1))), np.asarray(crops)):
+    tiled = jnp.tile(images, (32, 1, 1, 1))
+    crops = random_crop(jax.random.PRNGKey(0), tiled, 4)
+    chex.assert_shape(crops, (64, 4, 4, 1))
+    for img, crop in zip(np.asarray(tiled), np.asarray(crops)):
         windows = [(i, j) for i in range(3) for j in range(3) if np.array_equal(img[i:i + 4, j:j + 4], crop)]
-        assert len(windows) == 1  # a window of its own image, at one of the 3x3 offsets
-    offsets = {tuple(np.argwhere(np.asarray(jnp.tile(images, (8, 1, 1, 1)))[k] == np.asarray(crops)[k, 0, 0, 0])[0][:2])
-               for k in range(16)}
-    assert len(offsets) > 3  # the offsets vary
+        assert len(windows) == 1  # a window of its own image
+    offsets = {tuple(np.argwhere(np.asarray(tiled)[k] == np.asarray(crops)[k, 0, 0, 0])[0][:2]) for k in range(64)}
+    # The reference's randint(0, h - size): offsets 0..1 of 6 -> 4 (all four come up), never 2.
+    assert offsets == {(0, 0), (0, 1), (1, 0), (1, 1)}
 
 
 def test_squashed_sample_by_hand():

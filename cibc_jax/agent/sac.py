@@ -1,9 +1,12 @@
 """SAC with a pixel encoder: the base agent CIBC was shown on (SAC-AE's agent without the decoder).
 
-One update (CURL's schedule): every update the critic (twin Q, soft Bellman residual), which
-trains the encoder G_f; every `actor_update_every` updates the actor and the temperature, on
-the critic step's stop-gradient features; every `target_update_every` updates the target
-critic (tau 0.01, encoder tau 0.05). `update_many` runs blocks of L = lcm(actor, target period)
+The critic owns G_f (convs, then a Dense/LayerNorm/tanh head) and twin Q heads; the actor has its
+own head on the critic's convs, whose output it sees detached (SAC-AE's and CURL's actors tie
+their conv weights to the critic's and detach them). One update (CURL's schedule): every update
+the critic (twin Q, soft Bellman residual), which trains G_f; every `actor_update_every` updates
+the actor and the temperature, on the stop-gradient conv features of `obs` that the critic step
+computed (DrQ-v2's reuse); every `target_update_every` updates the target critic (tau 0.01,
+encoder tau 0.05). `update_many` runs blocks of L = lcm(actor, target period)
 updates with that schedule as static structure instead of a `lax.cond` per part.
 
 `SAC` also exposes its encoder (`features`, `encoder_params`, `with_encoder_params`,
@@ -27,6 +30,7 @@ from cibc_jax.agent.sac_losses import make_sac_losses
 from cibc_jax.config import SACConfig
 from cibc_jax.networks import Actor, Critic, Encoder
 from cibc_jax.networks.actor_critic import sample_tanh_gaussian
+from cibc_jax.networks.encoder import EncoderConvs, conv_params
 
 Params = Any
 
@@ -35,6 +39,7 @@ Params = Any
 class SACModules:
     """The Flax modules and optax optimisers a config implies (static, hashable)."""
     encoder: Encoder
+    convs: EncoderConvs       # the encoder's conv layers alone (what the actor reads)
     critic: Critic
     actor: Actor
     critic_opt: optax.GradientTransformation
@@ -52,9 +57,10 @@ def sac_parts(config: SACConfig, action_size: int):
     dtype = compute_dtype(config)
     m = SACModules(
         encoder=Encoder(config.num_filters, config.num_conv_layers, config.feature_dim, dtype, config.conv_impl),
+        convs=EncoderConvs(config.num_filters, config.num_conv_layers, dtype, config.conv_impl),
         critic=Critic(config.hidden_dim, config.hidden_layers, dtype),
         actor=Actor(action_size, config.hidden_dim, config.hidden_layers, config.log_std_min,
-                    config.log_std_max, dtype),
+                    config.log_std_max, dtype, config.feature_dim),
         critic_opt=optax.adam(config.critic_lr),
         actor_opt=optax.adam(config.actor_lr),
         alpha_opt=optax.adam(config.alpha_lr, b1=config.alpha_beta1))
@@ -76,7 +82,7 @@ class SACState(struct.PyTreeNode):
 
 
 class SACPolicy(struct.PyTreeNode):
-    """What acting reads: the encoder and the actor."""
+    """What acting reads: the critic's conv layers (`conv*` of G_f) and the actor."""
     encoder: Params
     actor: Params
     action_size: int = struct.field(pytree_node=False)
@@ -149,7 +155,8 @@ class SAC:
         action = jnp.zeros((1, action_size))
         critic = {"encoder": m.encoder.init(k_encoder, image)["params"],
                   "q": m.critic.init(k_q, features, action)["params"]}
-        actor = m.actor.init(k_actor, features)["params"]
+        conv_features = jax.eval_shape(lambda p: m.convs.apply({"params": conv_params(p)}, image), critic["encoder"])
+        actor = m.actor.init(k_actor, jnp.zeros(conv_features.shape, jnp.float32))["params"]
         log_alpha = jnp.log(jnp.asarray(self.config.init_temperature, jnp.float32))
         return SACState(critic=critic, critic_target=jax.tree.map(jnp.copy, critic), actor=actor,
                         log_alpha=log_alpha, critic_opt_state=m.critic_opt.init(critic),
@@ -157,12 +164,13 @@ class SAC:
                         step=jnp.zeros((), jnp.int32), action_size=int(action_size))
 
     def policy_params(self, state: SACState) -> SACPolicy:
-        return SACPolicy(encoder=state.critic["encoder"], actor=state.actor, action_size=state.action_size)
+        return SACPolicy(encoder=conv_params(state.critic["encoder"]), actor=state.actor,
+                         action_size=state.action_size)
 
     def act(self, policy: SACPolicy, obs, key, deterministic: bool = False):
         m, _ = self.parts(policy.action_size)
-        features = m.encoder.apply({"params": policy.encoder}, obs)
-        mean, log_std = m.actor.apply({"params": policy.actor}, features)
+        conv_features = m.convs.apply({"params": policy.encoder}, obs)
+        mean, log_std = m.actor.apply({"params": policy.actor}, conv_features)
         if deterministic:
             return jnp.tanh(mean)
         return sample_tanh_gaussian(key, mean, log_std)[0]
@@ -204,10 +212,10 @@ class SAC:
         actor_due = due(step, config.actor_update_every, position)
         target_due = due(step, config.target_update_every, position)
 
-        critic, critic_opt_state, aux, features = self.critic_step(state, batch, keys["critic"])
+        critic, critic_opt_state, aux, conv_features = self.critic_step(state, batch, keys["critic"])
 
         def actor_run(_):
-            return actor_update(m, losses, state, critic, features, keys["actor"])
+            return actor_update(m, losses, state, critic, conv_features, keys["actor"])
 
         def actor_skip(_):
             zero = jnp.zeros(())
@@ -231,23 +239,23 @@ class SAC:
 
     def critic_step(self, state: SACState, batch: dict, key):
         """One critic optimiser step (SAC eq. 5; trains G_f): (critic, optimiser state, metrics,
-        stop-gradient features of `obs` for the actor step)."""
+        stop-gradient conv features of `obs` for the actor step)."""
         m, losses = self.parts(state.action_size)
         grads, aux = jax.grad(lambda p: losses.critic_loss(p, state.critic_target, state.actor, state.log_alpha,
                                                            batch, key), has_aux=True)(state.critic)
-        features = aux.pop("features")
+        conv_features = aux.pop("conv_features")
         updates, critic_opt_state = m.critic_opt.update(grads, state.critic_opt_state, state.critic)
-        return optax.apply_updates(state.critic, updates), critic_opt_state, aux, features
+        return optax.apply_updates(state.critic, updates), critic_opt_state, aux, conv_features
 
 
 ACTOR_METRICS = ("actor_loss", "entropy", "alpha_loss")
 
 
-def actor_update(m: SACModules, losses, state: SACState, critic, features, key):
-    """One actor step and one temperature step against `critic`'s Q heads, on encoder features
-    of `obs` computed by the critic step (DrQ-v2's reuse; docs/DESIGN.md)."""
+def actor_update(m: SACModules, losses, state: SACState, critic, conv_features, key):
+    """One actor step and one temperature step against `critic`'s head and Q heads, on the conv
+    features of `obs` computed by the critic step (DrQ-v2's reuse; docs/DESIGN.md)."""
     (loss, aux), grads = jax.value_and_grad(losses.actor_loss, has_aux=True)(
-        state.actor, critic, state.log_alpha, features, key)
+        state.actor, critic, state.log_alpha, conv_features, key)
     updates, actor_opt_state = m.actor_opt.update(grads, state.actor_opt_state, state.actor)
     actor = optax.apply_updates(state.actor, updates)
     a_loss, a_grad = jax.value_and_grad(losses.alpha_loss)(state.log_alpha, aux["log_prob"])

@@ -110,7 +110,8 @@ class CURLQ(nn.Module):
         for name in ("q1", "q2"):
             y = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name=f"{name}_0", **_LINEAR)(x))
             y = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name=f"{name}_1", **_LINEAR)(y))
-            out.append(nn.Dense(1, dtype=self.dtype, name=f"{name}_2", **_LINEAR)(y)[..., 0].astype(jnp.float32))
+            # The last layer in float32: a bf16 Q would sit on a grid of 1/8 near 25.
+            out.append(nn.Dense(1, dtype=jnp.float32, name=f"{name}_2", **_LINEAR)(y.astype(jnp.float32))[..., 0])
         return tuple(out)
 
 
@@ -122,7 +123,9 @@ def center_crop(images: jax.Array, size: int) -> jax.Array:
 
 
 def random_crop(key: jax.Array, images: jax.Array, size: int) -> jax.Array:
-    """The reference's `random_crop`: an independent size x size window of each image (B, H, W, C)."""
+    """The reference's `random_crop`: an independent size x size window of each image (B, H, W, C),
+    its top-left offsets drawn as the reference draws them, `randint(0, h - size)`: 0..h-size-1
+    (0..15 at 100 -> 84), so the last row and column of offsets never come up."""
     b, h, w, c = images.shape
-    offsets = jax.random.randint(key, (b, 2), 0, jnp.array([h - size + 1, w - size + 1]))
+    offsets = jax.random.randint(key, (b, 2), 0, jnp.maximum(1, jnp.array([h - size, w - size])))
     return jax.vmap(lambda img, off: jax.lax.dynamic_slice(img, (off[0], off[1], 0), (size, size, c)))(images, offsets)

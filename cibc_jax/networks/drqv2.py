@@ -45,16 +45,20 @@ class Trunk(nn.Module):
 
 
 class MLP3(nn.Module):
-    """Linear -> ReLU -> Linear -> ReLU -> Linear (the reference's policy and Q heads)."""
+    """Linear -> ReLU -> Linear -> ReLU -> Linear (the reference's policy and Q heads); the last
+    Linear in `out_dtype` (float32 for Q heads: a bf16 Q would sit on a grid of 1/8 near 25)."""
     hidden_dim: int
     out_dim: int
     dtype: jnp.dtype = jnp.float32
+    out_dtype: jnp.dtype | None = None   # None: `dtype`
 
     @nn.compact
     def __call__(self, x):
         x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="linear0", **_LINEAR)(x.astype(self.dtype)))
         x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="linear1", **_LINEAR)(x))
-        return nn.Dense(self.out_dim, dtype=self.dtype, name="linear2", **_LINEAR)(x).astype(jnp.float32)
+        out_dtype = self.out_dtype or self.dtype
+        return nn.Dense(self.out_dim, dtype=out_dtype, name="linear2", **_LINEAR)(x.astype(out_dtype)).astype(
+            jnp.float32)
 
 
 class DrQActor(nn.Module):
@@ -78,8 +82,8 @@ class DrQCritic(nn.Module):
 
     def setup(self):
         self.trunk = Trunk(self.feature_dim, self.dtype)
-        self.q1 = MLP3(self.hidden_dim, 1, self.dtype)
-        self.q2 = MLP3(self.hidden_dim, 1, self.dtype)
+        self.q1 = MLP3(self.hidden_dim, 1, self.dtype, jnp.float32)
+        self.q2 = MLP3(self.hidden_dim, 1, self.dtype, jnp.float32)
 
     def __call__(self, h, action):
         z = self.trunk(h)

@@ -34,16 +34,41 @@ class PatchConv(nn.Module):
         return patches @ matrix.astype(self.dtype) + bias.astype(self.dtype)
 
 
+def _convs(x: jnp.ndarray, num_filters: int, num_layers: int, dtype, conv: str) -> jnp.ndarray:
+    """G_f's conv layers (named conv0..), inside the calling module: images (..., H, W, C) ->
+    flat ReLU features (..., h * w * num_filters) in `dtype`."""
+    batch_shape = x.shape[:-3]
+    x = x.reshape((-1,) + x.shape[-3:])
+    x = x.astype(dtype) / 255 if x.dtype == jnp.uint8 else x.astype(dtype)
+    for i in range(num_layers):
+        strides = (2, 2) if i == 0 else (1, 1)
+        if conv == "patches":
+            x = PatchConv(num_filters, (3, 3), strides, dtype=dtype, name=f"conv{i}")(x)
+        else:
+            x = make_conv(conv, num_filters, strides, "VALID", dtype, name=f"conv{i}")(x)
+        x = nn.relu(x)
+    return x.reshape(batch_shape + (-1,))
+
+
+def _head(h: jnp.ndarray, feature_dim: int, dtype) -> jnp.ndarray:
+    """The head on flat conv features (named fc, ln), inside the calling module:
+    Dense(feature_dim) in `dtype`, then LayerNorm and tanh in float32 (SAC-AE's encoder output)."""
+    x = nn.Dense(feature_dim, dtype=dtype, name="fc")(h.astype(dtype)).astype(jnp.float32)
+    return jnp.tanh(nn.LayerNorm(name="ln")(x))
+
+
 class Encoder(nn.Module):
     """Images (..., H, W, C) -> features (..., feature_dim).
 
     uint8 pixels are scaled to [0, 1] (x / 255) in `dtype`, so that the conversion is one
     pass straight to the compute dtype; other inputs (the transfer networks' float maps)
     are taken as they are. 4 conv layers 3x3 with 32 channels, strides 2,1,1,1, VALID
-    padding, ReLU; then flatten, Dense(feature_dim), LayerNorm, tanh. Convs and the Dense
-    run in `dtype` (bf16 for mixed precision); parameters, LayerNorm and the output are float32.
+    padding, ReLU; then flatten, Dense(feature_dim), LayerNorm, tanh (SAC-AE's output; CURL's
+    drops the tanh). Convs and the Dense run in `dtype` (bf16 for mixed precision); parameters,
+    LayerNorm and the output are float32.
     `conv="patches"` computes the same convs as patches + matmul (`PatchConv`); `conv="seedwise"`
     as one plain conv per seed when seeds are vmapped (`networks.conv.SeedwiseConv`).
+    Its parameters are `conv0..` (what `EncoderConvs` reads) and `fc`, `ln` (`EncoderHead`'s).
     """
     num_filters: int = 32
     num_layers: int = 4
@@ -53,17 +78,34 @@ class Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        batch_shape = x.shape[:-3]
-        x = x.reshape((-1,) + x.shape[-3:])
-        x = x.astype(self.dtype) / 255 if x.dtype == jnp.uint8 else x.astype(self.dtype)
-        for i in range(self.num_layers):
-            strides = (2, 2) if i == 0 else (1, 1)
-            if self.conv == "patches":
-                x = PatchConv(self.num_filters, (3, 3), strides, dtype=self.dtype, name=f"conv{i}")(x)
-            else:
-                x = make_conv(self.conv, self.num_filters, strides, "VALID", self.dtype, name=f"conv{i}")(x)
-            x = nn.relu(x)
-        x = x.reshape((x.shape[0], -1))
-        x = nn.Dense(self.feature_dim, dtype=self.dtype, name="fc")(x).astype(jnp.float32)
-        x = nn.LayerNorm(name="ln")(x)
-        return jnp.tanh(x).reshape(batch_shape + (self.feature_dim,))
+        return _head(_convs(x, self.num_filters, self.num_layers, self.dtype, self.conv), self.feature_dim,
+                     self.dtype)
+
+
+class EncoderConvs(nn.Module):
+    """`Encoder`'s conv layers alone: images -> flat conv features (..., h * w * num_filters);
+    its parameters are the `conv*` entries of an `Encoder`'s."""
+    num_filters: int = 32
+    num_layers: int = 4
+    dtype: jnp.dtype = jnp.float32
+    conv: str = "xla"
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        return _convs(x, self.num_filters, self.num_layers, self.dtype, self.conv)
+
+
+class EncoderHead(nn.Module):
+    """`Encoder`'s head alone: flat conv features -> Dense, LayerNorm, tanh (parameters `fc`, `ln`).
+    SAC's actor has one of its own on the critic's convs (SAC-AE / CURL)."""
+    feature_dim: int = 50
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, h: jnp.ndarray) -> jnp.ndarray:
+        return _head(h, self.feature_dim, self.dtype)
+
+
+def conv_params(encoder_params: dict) -> dict:
+    """The `conv*` entries of an `Encoder`'s parameters (what `EncoderConvs` applies)."""
+    return {k: v for k, v in encoder_params.items() if k.startswith("conv")}
