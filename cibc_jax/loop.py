@@ -84,7 +84,7 @@ class Layout:
     seeds: int
     num_envs: int             # N, training envs per seed
     eval_episodes: int        # E, envs per seed and cohort
-    cohorts: int              # K
+    cohorts: int              # K (`Schedule.cohorts`)
     eval_iterations: tuple    # iteration after which each evaluation starts (sorted; 0: before training)
     episode_steps: int        # agent steps of one episode (T)
     updates: Fraction         # updates per iteration and seed (N x updates per agent step), exactly
@@ -98,20 +98,6 @@ class Layout:
 
     def for_seeds(self, seeds_here: int) -> "Layout":
         return dataclasses.replace(self, seeds=seeds_here)
-
-
-def cohorts_needed(eval_iterations, episode_steps: int) -> int:
-    """The fewest cohort slots such that evaluation i + K starts after evaluation i has finished.
-
-    An evaluation that starts after iteration s restarts its envs in iteration s + 1 and
-    ends its episodes in iteration s + 1 + T, so its slot is free for one starting after
-    iteration s + 1 + T.
-    """
-    points = list(eval_iterations)
-    for k in range(1, len(points) + 1):
-        if all(points[i + k] - points[i] >= episode_steps + 1 for i in range(len(points) - k)):
-            return k
-    return max(1, len(points))
 
 
 def split_keys(key: jax.Array) -> dict[str, jax.Array]:
@@ -161,7 +147,7 @@ def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed:
     run's start), and strongly typed: a weakly typed leaf here made the chunk's program differ from
     a resumed run's (a checkpoint restores strong types), so a resume missed the compilation cache.
     """
-    return jax.jit(lambda: strongly_typed(_fresh_carry(agent, env, layout, replay_capacity, seed)))()
+    return jax.jit(lambda: strongly_typed(fresh_carry(agent, env, layout, replay_capacity, seed)))()
 
 
 def strongly_typed(tree):
@@ -170,7 +156,8 @@ def strongly_typed(tree):
                         tree)
 
 
-def _fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
+def fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
+    """`init_carry`'s computation, untraced (what a caller jits, or keeps jitted: runner, programs.py)."""
     n_seeds, n_train, per_seed_envs = layout.seeds, layout.num_envs, layout.envs_per_seed
     root = jax.random.PRNGKey(seed)
     per_seed = jax.vmap(lambda k: jax.random.split(k, 4))(jax.random.split(root, n_seeds))   # (S, 4, key)

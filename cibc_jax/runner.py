@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cibc_jax import artefacts, envs, loop, replay, seeds, stopping
+from cibc_jax import artefacts, envs, extend, loop, programs, replay, seeds, stopping
 from cibc_jax import tensorboard as tb
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import check_agent, make_agent
@@ -105,13 +105,18 @@ def check_finite(stats, checkpoint: str | None) -> None:
 
 
 class _Progress:
+    """The progress bar. Its time left is ours, from the speed of update iterations: tqdm's own
+    would average in the random warm-up, which runs far faster than the updates that follow."""
+
     def __init__(self, total: int, initial: int, enabled: bool):
         self.bar = None
         if enabled:
             from tqdm import tqdm
-            self.bar = tqdm(total=total, initial=initial, unit="frame", dynamic_ncols=True, file=sys.stderr)
+            self.bar = tqdm(total=total, initial=initial, unit="frame", dynamic_ncols=True, file=sys.stderr,
+                            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
 
-    def update(self, frames: int, fps: float | None, last_eval: float | None, phase: str):
+    def update(self, frames: int, fps: float | None, last_eval: float | None, phase: str,
+               left_seconds: float | None = None):
         if self.bar is None:
             return
         post = {"phase": phase}
@@ -119,6 +124,8 @@ class _Progress:
             post["fps/seed"] = f"{fps:.0f}"
         if last_eval is not None:
             post["eval"] = f"{last_eval:.0f}"
+        post["left"] = "after warm-up" if phase == "warm-up" else (
+            time.strftime("%H:%M:%S", time.gmtime(left_seconds)) if left_seconds is not None else "timing")
         self.bar.set_postfix(post)
         self.bar.update(frames)
 
@@ -142,17 +149,11 @@ def extends(saved: TrainConfig, cfg: TrainConfig) -> bool:
     return cfg.frames > saved.frames and dataclasses.replace(saved, frames=cfg.frames) == cfg
 
 
-def check_extension(saved: TrainConfig, cfg: TrainConfig, env: envs.Env) -> None:
-    """The longer run must keep the shorter one's evaluations (the same points, then more) and its
-    evaluation cohorts; ConfigError saying why not otherwise."""
-    old, new = make_schedule(saved), make_schedule(cfg)
-    if new.eval_iterations[:len(old.eval_iterations)] != old.eval_iterations:
-        raise ConfigError(f"cannot extend to {cfg.frames} frames: the run's last evaluation ({saved.frames} frames) "
-                          f"is not on the --eval-every {cfg.eval_every} grid of the longer run")
-    if loop.cohorts_needed(old.eval_iterations, env.max_agent_steps) != loop.cohorts_needed(
-            new.eval_iterations, env.max_agent_steps):
-        raise ConfigError(f"cannot extend to {cfg.frames} frames: the longer run needs another number of "
-                          "evaluation env groups")
+def check_extension(saved: TrainConfig, cfg: TrainConfig) -> None:
+    """The longer run must keep the shorter one's evaluation grid; ConfigError saying why not otherwise."""
+    problem = make_schedule(saved).extension_problem(make_schedule(cfg))
+    if problem:
+        raise ConfigError(f"cannot extend the run to {cfg.frames} frames: {problem}")
 
 
 def is_complete(cfg: TrainConfig, out: str) -> bool:
@@ -160,14 +161,6 @@ def is_complete(cfg: TrainConfig, out: str) -> bool:
     schedule = make_schedule(cfg)
     final = schedule.frames(schedule.total_iterations)
     return any(r.get("frames") == final for r in rd.read_rows(out, "eval")) if os.path.isdir(out) else False
-
-
-def _extended_carry(carry: loop.Carry, n_evals: int) -> loop.Carry:
-    """A shorter run's carry for a longer run: its per-evaluation results padded with evaluations to come."""
-    pad = n_evals - carry.evals.results.shape[1]
-    evals = carry.evals.replace(results=np.pad(np.asarray(carry.evals.results), ((0, 0), (0, pad))),
-                                done=np.pad(np.asarray(carry.evals.done), ((0, 0), (0, pad))))
-    return carry.replace(evals=evals)
 
 
 def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite: bool = False):
@@ -183,7 +176,7 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
         if not extends(saved, cfg):
             run.check_config(cfg)
         else:
-            check_extension(saved, cfg, envs.make(cfg.task, **cfg.env_kwargs()))
+            check_extension(saved, cfg)
     elif run.started() and not overwrite:
         raise rd.RunDirError(f"run directory {out} holds a run; pass --resume {out} or --overwrite")
     schedule = make_schedule(cfg)
@@ -237,7 +230,7 @@ def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_a
 def _layout(cfg: TrainConfig, schedule: Schedule, env: envs.Env) -> loop.Layout:
     return loop.Layout(
         seeds=cfg.seeds, num_envs=cfg.num_envs, eval_episodes=cfg.eval_episodes,
-        cohorts=loop.cohorts_needed(schedule.eval_iterations, env.max_agent_steps),
+        cohorts=schedule.cohorts(env.max_agent_steps),
         eval_iterations=schedule.eval_iterations, episode_steps=env.max_agent_steps,
         updates=schedule.updates_per_iteration, init_steps=cfg.init_steps,
         batch_size=cfg.batch_size, seed_loop=cfg.seed_loop)
@@ -255,21 +248,37 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
         say("note: no accelerator found, running on CPU; this is slow (shorten the run with --frames)")
     say("building the agents, replay buffers and envs...")
     saved = run.read_config() if resume and os.path.isfile(run.file(rd.CONFIG)) else cfg
-    extending = saved != cfg and run.started()
-    if saved != cfg and not extending:
+    if saved != cfg and not run.started():
         run.write_config(cfg)  # nothing to continue from: the longer run starts afresh
-    built = (saved, _layout(saved, make_schedule(saved), env)) if extending else (cfg, layout)
-    carry = stopping.in_thread(loop.init_carry, agent, env, built[1], cfg.replay_capacity, cfg.seed)
+    # What determines the programs: the agent, the task's env, the layout, the devices (programs.py).
+    program_key = (agent, cfg.task, tuple(sorted(cfg.env_kwargs().items())), layout, tuple(d.id for d in used))
+    fresh = programs.cached("init_carry", program_key + (cfg.replay_capacity, cfg.seed), lambda: jax.jit(
+        lambda: loop.strongly_typed(loop.fresh_carry(agent, env, layout, cfg.replay_capacity, cfg.seed))))
+    carry = stopping.in_thread(fresh)
     checkpoint = None
     if run.started() and resume:
-        carry, iteration = run.restore(carry, built[0], warn=say)
+        shorter = {}
+
+        def older(saved_dict):  # a checkpoint of the shorter run this one extends: its own shapes
+            try:
+                was = TrainConfig.from_dict(saved_dict)
+            except (ConfigError, TypeError, KeyError):
+                return None
+            if not extends(was, cfg) or make_schedule(was).extension_problem(schedule):
+                return None
+            shorter["layout"] = _layout(was, make_schedule(was), env)
+            return extend.carry_shapes(agent, env, shorter["layout"], cfg.replay_capacity, cfg.seed), was
+
+        restored, iteration, read_with = run.restore_extending(carry, cfg, older, warn=say)
         checkpoint = run.checkpoints()[-1][1]
-        if extending:  # the longer run continues from here; its checkpoints and config say so from now on
-            carry = _extended_carry(carry, len(schedule.eval_iterations))
+        if read_with != cfg:  # the longer run continues from here; its checkpoints and config say so from now on
+            carry = extend.extended_carry(restored, shorter["layout"], layout, carry)
             checkpoint = run.save(carry, iteration, {"config": cfg.to_dict(), "frames": schedule.frames(iteration)},
                                   cfg.keep_checkpoints)
             run.write_config(cfg)
-            say(f"extending {run.path} from {saved.frames} to {cfg.frames} frames")
+            say(f"extending {run.path} from {read_with.frames} to {cfg.frames} frames")
+        else:
+            carry = restored
         dropped = run.drop_rows_after(iteration)
         say(f"resuming {run.path} at frame {schedule.frames(iteration)} (checkpoint {checkpoint})"
             + (f"; {dropped} row(s) logged after it moved to {rd.DROPPED}" if dropped else ""))
@@ -287,7 +296,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     reset_stats = jax.jit(loop.reset_stats, donate_argnums=0, out_shardings=seeds.seed_shardings(carry, used))
     say("compiling the training program...")
     t0 = time.perf_counter()
-    compiled = stopping.in_thread(lambda: chunk_fn.lower(carry, jnp.int32(1), jnp.bool_(True)).compile())
+    compiled = programs.cached("chunk", program_key + (programs.avals(carry),), lambda: stopping.in_thread(
+        lambda: chunk_fn.lower(carry, jnp.int32(1), jnp.bool_(True)).compile()))
     say(f"compiled in {time.perf_counter() - t0:.0f} s")
 
     iteration = int(carry.iteration)
@@ -325,12 +335,19 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                 iteration += n
                 if iteration == warm_end:
                     size, estimate = 1, None
+                warming = iteration <= warm_end
+                left = None if warming or estimate is None else (schedule.total_iterations - iteration) * estimate
                 bar.update(n * schedule.frames_per_iteration, n * schedule.frames_per_iteration / seconds,
-                           last_eval, "train")
-                if not projected and iteration > warm_end + 1 and iteration > start_iteration + 1:
-                    remaining = (schedule.total_iterations - iteration) * estimate
-                    say(f"note: {n * schedule.frames_per_iteration / seconds:.0f} frames/s per seed; projected "
-                        f"{remaining / 60:.1f} more minutes to {schedule.frames(schedule.total_iterations)} frames")
+                           last_eval, "warm-up" if warming else "train", left)
+                if warming and iteration == warm_end and not accelerator:
+                    say(f"note: warm-up done at frame {schedule.frames(iteration)}; timing the first iteration of "
+                        f"updates for a projection")
+                # The projection from the first timed chunk of updates (one iteration: the warm-up's speed says nothing).
+                if not projected and not warming and iteration > start_iteration:
+                    remaining = left
+                    say(f"note: {n * schedule.frames_per_iteration / seconds:.0f} frames/s per seed over the first "
+                        f"{n} iteration(s) with updates; projected {remaining / 60:.1f} more minutes to "
+                        f"{schedule.frames(schedule.total_iterations)} frames")
                     if not accelerator and remaining > CPU_HOURS_WARNING * 3600:
                         say(f"note: that is {remaining / 3600:.0f} hours on this CPU. A CPU-sized run that finishes "
                             f"in minutes: {CPU_SIZED_FLAGS} (README: 'How long things take')")

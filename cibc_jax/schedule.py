@@ -3,6 +3,8 @@
 One iteration steps every env of a seed once: `num_envs * action_repeat` frames per seed.
 Numbers of frames are honoured where they are multiples of that; otherwise they are
 rounded once, here, and `notes` says how (the loop prints the notes before it starts).
+The evaluation grid lives here whole: its points, how many cohorts of evaluation envs it
+needs (`cohorts`), and whether a longer run keeps a shorter one's grid (`extension_problem`).
 """
 from __future__ import annotations
 
@@ -25,6 +27,33 @@ class Schedule:
 
     def frames(self, iteration: int) -> int:
         return iteration * self.frames_per_iteration
+
+    def cohorts(self, episode_steps: int) -> int:
+        """The fewest cohort slots of evaluation envs such that evaluation i + K starts after
+        evaluation i has finished (episodes of `episode_steps` agent steps).
+
+        An evaluation that starts after iteration s restarts its envs in iteration s + 1 and
+        ends its episodes in iteration s + 1 + T, so its slot is free for one starting after
+        iteration s + 1 + T.
+        """
+        points = list(self.eval_iterations)
+        for k in range(1, len(points) + 1):
+            if all(points[i + k] - points[i] >= episode_steps + 1 for i in range(len(points) - k)):
+                return k
+        return max(1, len(points))
+
+    def extension_problem(self, longer: "Schedule") -> str | None:
+        """Why the run of `longer` cannot continue this (shorter) one, in the user's words; None if it can:
+        the longer run must evaluate at every point this one did, on the same grid."""
+        old, new = self.eval_iterations, longer.eval_iterations
+        if longer.frames_per_iteration != self.frames_per_iteration or longer.total_iterations <= self.total_iterations:
+            return "the longer run must keep the run's iterations and add to them"
+        if new[:len(old)] != old:
+            last = self.frames(old[-1])
+            return (f"the run's final evaluation, at {last} frames, is not on the evaluation grid of the longer "
+                    f"run (every {self.frames(old[1]) if len(old) > 1 else last} frames), so its curve would "
+                    "mix two grids; extend a run whose --frames is a multiple of --eval-every")
+        return None
 
     def next_stop(self, iteration: int) -> int:
         """The first evaluation, checkpoint or end after `iteration`: chunks never cross one."""

@@ -143,8 +143,8 @@ except rd.CheckpointError as err:
         assert len(lines) == 1 and lines[0].startswith("warning: checkpoint"), done.stderr[-3000:]
     else:
         assert done.returncode == 2, done.stderr[-3000:]
-        assert len(lines) == 2 and lines[0].startswith("warning: checkpoint"), done.stderr[-3000:]
-        assert lines[1].startswith("error: checkpoint") and "no intact checkpoint" in lines[1]
+        assert len(lines) == 1 and lines[0].startswith("error: checkpoint"), done.stderr[-3000:]
+        assert "no intact checkpoint" in lines[0] and "(and 1 older one(s))" in lines[0]
 
 
 def test_the_agents_alone_restore_from_a_checkpoint(run):

@@ -23,10 +23,24 @@ from tiny import TINY, as_logged, without_timings
 pytestmark = pytest.mark.slow
 
 
+SAID = []  # what the full run said
+
+
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("full") / "run")
-    return out, runner.train(TINY, out, progress=False, say=lambda _: None)
+    return out, runner.train(TINY, out, progress=False, say=SAID.append)
+
+
+def test_the_projection_comes_from_the_first_iteration_of_updates(full_run):
+    """No time left is said during the random warm-up (its speed says nothing of the updates'); the
+    projection follows the first timed iteration with updates (a CPU iteration of a default run is
+    one update: seconds to a minute), and says so."""
+    notes = [m for m in SAID if m.startswith("note:")]
+    warm = [i for i, m in enumerate(notes) if "warm-up done at frame 496" in m]   # iterations 0..30 of 16 frames: update 1 is in 31
+    projected = [i for i, m in enumerate(notes) if "projected" in m]
+    assert len(warm) == 1 and len(projected) == 1 and projected[0] == warm[0] + 1
+    assert "over the first 1 iteration(s) with updates" in notes[projected[0]]
 
 
 def test_default_agent_metrics_are_pinned(full_run):
@@ -90,7 +104,8 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
     # Evaluation 1 ran the agent exactly as it was after iteration 64 (in cohort slot 1 % 2).
     final, _ = rd.RunDir(out).restore(template, TINY)
     frozen = jax.tree.map(lambda x: x[:, 1], final.evals.policy)
-    chex.assert_trees_all_equal(frozen.encoder, at_64.agents.base.critic["encoder"])
+    chex.assert_trees_all_equal(frozen.encoder, {k: v for k, v in at_64.agents.base.critic["encoder"].items()
+                                                 if k.startswith("conv")})
     chex.assert_trees_all_equal(frozen.actor, at_64.agents.base.actor)
 
 

@@ -45,3 +45,24 @@ def test_updates_this_iteration_honours_any_rate_exactly():
             counts.append(every + int(extra))
         assert counts == expected, rate
         assert sum(counts) == 6 * rate  # exactly the rate over whole periods
+
+
+def test_cohorts_by_hand():
+    # Evaluations after iterations 0, 25, 50 of episodes of 125 agent steps: an evaluation holds its
+    # slot for 126 iterations, so all three overlap (K = 3); 0..100 needs K = 5; with 25-step episodes
+    # a slot is free again 26 iterations on, so K = 2.
+    cfg = dataclasses.replace(TINY, seeds=1, frames=800, eval_every=400)   # 16 frames per iteration
+    assert make_schedule(cfg).eval_iterations == (0, 25, 50)
+    assert make_schedule(cfg).cohorts(125) == 3
+    assert make_schedule(dataclasses.replace(cfg, frames=1600)).cohorts(125) == 5
+    assert make_schedule(dataclasses.replace(cfg, frames=1600)).cohorts(25) == 2
+    assert make_schedule(dataclasses.replace(cfg, frames=1600)).cohorts(24) == 1
+
+
+def test_a_longer_run_extends_one_on_its_grid_and_says_why_not_otherwise():
+    short, longer = (make_schedule(dataclasses.replace(TINY, frames=f)) for f in (2048, 3072))
+    assert short.extension_problem(longer) is None
+    off_grid = make_schedule(dataclasses.replace(TINY, frames=2000, eval_every=1024))  # ends at 2000, off the grid
+    problem = off_grid.extension_problem(make_schedule(dataclasses.replace(TINY, frames=4096, eval_every=1024)))
+    assert "2000 frames" in problem and "not on the evaluation grid" in problem and "\n" not in problem
+    assert longer.extension_problem(short) is not None  # shorter is no extension

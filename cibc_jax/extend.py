@@ -1,0 +1,58 @@
+"""Extending a run (`--resume RUN --frames N`, N larger): the shorter run's carry as the longer run's.
+
+The longer run keeps everything the shorter one learned and logged (agents, buffers, envs, keys,
+counters, the results of its evaluations) and gains room for the evaluations to come. Where the
+longer run's evaluations overlap differently it needs more cohorts K of evaluation envs
+(`Schedule.cohorts`; adding points never needs fewer); the cohort slots are then rebuilt: an
+evaluation in flight moves, with its frozen policy, its envs and its returns so far, from slot
+index % K_old to slot index % K_new (the slot the longer run's schedule gives it), and the other
+slots start free with freshly reset envs (each evaluation restarts its envs from keys fixed by
+its index, so those states never reach a result).
+"""
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from cibc_jax import loop
+
+
+def carry_shapes(agent, env, layout: loop.Layout, replay_capacity: int, seed: int):
+    """The shapes and dtypes of a fresh carry of `layout`, computed without running anything."""
+    return jax.eval_shape(lambda: loop.init_carry(agent, env, layout, replay_capacity, seed))
+
+
+def extended_carry(old: loop.Carry, old_layout: loop.Layout, new_layout: loop.Layout, fresh: loop.Carry) -> loop.Carry:
+    """`old` (a checkpoint of the shorter run) as a carry of the longer run, whose fresh carry is `fresh`."""
+    n_evals = len(new_layout.eval_iterations)
+    pad = n_evals - np.shape(old.evals.results)[1]
+    results = np.pad(np.asarray(old.evals.results), ((0, 0), (0, pad)), constant_values=np.nan)
+    done = np.pad(np.asarray(old.evals.done), ((0, 0), (0, pad)))
+    if new_layout.cohorts == old_layout.cohorts:
+        return old.replace(evals=old.evals.replace(results=results, done=done))
+    n_seeds, n_train, n_eval = old_layout.seeds, old_layout.num_envs, old_layout.eval_episodes
+    k_old, k_new = old_layout.cohorts, new_layout.cohorts
+    index = np.asarray(old.evals.index)
+    moves = [(s, k, int(index[s, k]) % k_new) for s in range(n_seeds) for k in range(k_old) if index[s, k] >= 0]
+
+    def by_seed(leaf, layout):
+        return np.array(leaf).reshape((n_seeds, layout.envs_per_seed) + np.shape(leaf)[1:])
+
+    def env_leaf(new_leaf, old_leaf):
+        new, was = by_seed(new_leaf, new_layout), by_seed(old_leaf, old_layout)
+        new[:, :n_train] = was[:, :n_train]
+        for s, k, j in moves:
+            new[s, n_train + j * n_eval:n_train + (j + 1) * n_eval] = was[s, n_train + k * n_eval:n_train + (k + 1) * n_eval]
+        return new.reshape(np.shape(new_leaf))
+
+    def slot_leaf(new_leaf, old_leaf):  # (S, K, ...) per cohort slot
+        new = np.array(new_leaf)
+        for s, k, j in moves:
+            new[s, j] = np.asarray(old_leaf)[s, k]
+        return new
+
+    fields = {name: jax.tree.map(slot_leaf, getattr(fresh.evals, name), getattr(old.evals, name))
+              for name in ("policy", "index", "restarting", "ended", "returns")}
+    evals = fresh.evals.replace(**fields, results=results, done=done, video=old.evals.video,
+                                video_index=old.evals.video_index)
+    return old.replace(env_state=jax.tree.map(env_leaf, fresh.env_state, old.env_state), evals=evals)
