@@ -4,7 +4,7 @@
         [--seeds 1000 1001 1002 1003] [--budgets 6/12 8/16 100/50] [--x64] [--out FILE.json]
 
 States come from dm_control rollouts with uniform random actions (task seeds `--seeds`, not the
-parity test's), one every 10 steps while something touches. For each state one control step is
+parity test's), one every `--every` agent steps while something touches. For each state one control step is
 taken by:
   * dm_control itself, at the model's own solver settings (Newton, 100 iterations, 50 line-search
     iterations, tolerance 1e-8): the reference;
@@ -29,14 +29,42 @@ def parse_args(argv=None):
     p.add_argument("--task", default="quadruped_run")
     p.add_argument("--states", type=int, default=160)
     p.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002, 1003])
+    p.add_argument("--every", type=int, default=10, help="agent steps between states taken (whole episodes)")
+    p.add_argument("--landings", action="store_true",
+                   help="instead, the first 3 contact states after each reset (the body's first touch-downs)")
     p.add_argument("--budgets", nargs="+", default=["6/12", "8/16", "100/50"])
     p.add_argument("--x64", action="store_true", help="MJX in float64 (jax_enable_x64)")
     p.add_argument("--out", default="bench_results/quadruped_parity.json")
     return p.parse_args(argv)
 
 
-def contact_states(task: str, seeds, n: int):
-    """(qpos, qvel, act, action, ncon) of contact states from random rollouts of dm_control."""
+def landing_states(task: str, seeds, n: int):
+    """(qpos, qvel, act, action, ncon) of the first 3 contact states after each of many resets."""
+    import numpy as np
+    from dm_control import suite
+    domain, name = task.split("_", 1)
+    out, per_seed = [], -(-n // len(seeds))
+    for seed in seeds:
+        env = suite.load(domain, name, task_kwargs={"random": seed})
+        spec, rng, found = env.action_spec(), np.random.default_rng(seed), 0
+        while found < per_seed:
+            env.reset()
+            taken = 0
+            for _ in range(200):
+                env.step(rng.uniform(spec.minimum, spec.maximum))
+                p = env.physics
+                if p.data.ncon > 0:
+                    out.append((p.data.qpos.copy(), p.data.qvel.copy(), p.data.act.copy(),
+                                rng.uniform(spec.minimum, spec.maximum), int(p.data.ncon)))
+                    found, taken = found + 1, taken + 1
+                    if taken == 3 or found >= per_seed:
+                        break
+    return out[:n]
+
+
+def contact_states(task: str, seeds, n: int, every: int = 10):
+    """(qpos, qvel, act, action, ncon) of contact states from random rollouts of dm_control, one
+    every `every` agent steps while something touches, spread over whole episodes."""
     import numpy as np
     from dm_control import suite
     domain, name = task.split("_", 1)
@@ -53,7 +81,7 @@ def contact_states(task: str, seeds, n: int):
             if ts.last():
                 env.reset()
             p = env.physics
-            if p.data.ncon > 0 and t % 10 == 0:
+            if p.data.ncon > 0 and t % every == 0:
                 out.append((p.data.qpos.copy(), p.data.qvel.copy(), p.data.act.copy(),
                             rng.uniform(spec.minimum, spec.maximum), int(p.data.ncon)))
                 found += 1
@@ -98,7 +126,8 @@ def main(argv=None) -> int:
     physics = suite.load(domain, name, task_kwargs={"random": 0}).physics
     reference_model = physics.model.ptr                      # dm_control's own model and solver settings
     n_sub = int(round(suite.load(domain, name).control_timestep() / reference_model.opt.timestep))
-    states = contact_states(args.task, args.seeds, args.states)
+    states = (landing_states(args.task, args.seeds, args.states) if args.landings
+              else contact_states(args.task, args.seeds, args.states, args.every))
     print(f"{len(states)} contact states of {args.task} (seeds {args.seeds}); reference: C at "
           f"{reference_model.opt.iterations}/{reference_model.opt.ls_iterations}, tolerance "
           f"{reference_model.opt.tolerance:g}, solver {int(reference_model.opt.solver)}, cone "

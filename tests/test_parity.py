@@ -268,3 +268,54 @@ def test_reset_distribution_parity(task):
     _assert_same_distribution(qpos, ref_qpos, f"{task} initial qpos")
     for key, reference in ref["reset_task_state"].items():
         _assert_same_distribution(np.asarray(task_state[key], np.float64), reference, f"{task} initial {key}")
+
+
+TOUCH_DOWN_SEEDS = (500, 501, 502, 503)  # not the rollouts' seeds above
+TOUCH_DOWNS = 6                          # per seed: the first 3 contacts after each of 2 resets
+
+
+def touch_down_states(task: str):
+    """dm_control's first contact states after resets (the body falls to the floor) and one control
+    step from each: the state class where MJX's plane-capsule frame differed (envs/mjx_contact.py)."""
+    domain, name = _split(task)
+    states, actions, nexts = [], [], []
+    for seed in TOUCH_DOWN_SEEDS:
+        env = suite.load(domain, name, task_kwargs={"random": seed})
+        spec, rng, found = env.action_spec(), np.random.default_rng(seed), 0
+        while found < TOUCH_DOWNS:
+            env.reset()
+            taken = 0
+            for _ in range(200):
+                env.step(rng.uniform(spec.minimum, spec.maximum))
+                p = env.physics
+                if p.data.ncon > 0:
+                    states.append((p.data.qpos.copy(), p.data.qvel.copy(), p.data.act.copy()))
+                    found, taken = found + 1, taken + 1
+                    if taken == 3 or found == TOUCH_DOWNS:
+                        break
+    physics = suite.load(domain, name, task_kwargs={"random": 0}).physics
+    n_sub = int(round(suite.load(domain, name).control_timestep() / physics.model.opt.timestep))
+    rng = np.random.default_rng(7)
+    for qpos, qvel, act in states:
+        physics.data.qpos[:], physics.data.qvel[:], physics.data.act[:] = qpos, qvel, act
+        physics.forward()
+        a = rng.uniform(spec.minimum, spec.maximum)
+        physics.set_control(a)
+        physics.step(n_sub)
+        actions.append(a), nexts.append(physics.data.qpos.copy())
+    return {"dyn_qpos": np.asarray([s[0] for s in states]), "dyn_qvel": np.asarray([s[1] for s in states]),
+            "dyn_act": np.asarray([s[2] for s in states]), "dyn_action": np.asarray(actions),
+            "dyn_next": np.asarray(nexts)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["quadruped_run"])
+def test_dynamics_parity_on_touch_downs(task):
+    """The first touch-downs after resets, drawn with other seeds than the rollouts above: with
+    MJX 3.17's own plane-capsule frame quadruped's one-step qpos error there was 4.4e-4 at any
+    solver budget and in float64 too (experiments/quadruped_parity.py --landings); with MuJoCo's frame
+    it is within the parity bound."""
+    ref = touch_down_states(task)
+    err = np.abs(one_step_from_states(ours(task), ref) - ref["dyn_next"]).max()
+    _figure(task, "touch_down_max_abs_dqpos", err)
+    assert err <= 1e-4, f"{task}: max |dqpos| on touch-downs = {err:.2e}"

@@ -16,6 +16,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from cibc_jax.envs.mjx_contact import use_mujoco_capsule_frames
+
 MJX_ADJUSTMENTS = {
     "energy flag off": "MJX does not implement mjENBL_ENERGY (cartpole enables it); it only "
                        "fills data.energy, which no DMC task reads, so dynamics are unchanged.",
@@ -23,7 +25,12 @@ MJX_ADJUSTMENTS = {
                          "in float32 the solver never reaches dm_control's 1e-8 tolerance, so every "
                          "step would run all iterations (46 ms vs 12 ms per walker control step on an "
                          "H100); the parity tests bound the one-step qpos error at these values.",
+    "capsule contact frame": "plane-capsule contacts take MuJoCo's tangent (the capsule axis projected on the "
+                             "plane) also where the axis is within 30 degrees of the normal, where MJX 3.17 "
+                             "falls back to a fixed tangent and turns the pyramidal friction cone "
+                             "(envs/mjx_contact.py).",
 }
+use_mujoco_capsule_frames()  # before anything is traced
 
 
 def load_dm_control_model(domain: str) -> mujoco.MjModel:
