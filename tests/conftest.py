@@ -26,11 +26,12 @@ def cached_env(task: str, **overrides):
 
 
 # The test files that take longest, longest first (cold, 2 CPU cores, 2026-12-15: test_runner
-# ~10 min, the others 2-8 min). `make test` hands whole files to its two workers in collection
-# order (--dist loadfile --no-loadscope-reorder); by default xdist orders them by their number of
-# tests, which started test_runner (11 tests) last, on one worker, while the other sat idle.
-LONGEST_FIRST = ("test_runner.py", "test_parity.py", "test_agent.py", "test_env.py", "test_captured_constants.py",
-                 "test_curl.py", "test_drqv2.py", "test_cli.py", "test_seeds.py")
+# ~10 min, the others 2-8 min; 2026-12-17: test_checkpoints' damage matrix ~6.5 min). `make test`
+# hands whole files to its two workers in collection order (--dist loadfile --no-loadscope-reorder);
+# by default xdist orders them by their number of tests, which started test_runner (11 tests) last,
+# on one worker, while the other sat idle.
+LONGEST_FIRST = ("test_runner.py", "test_checkpoints.py", "test_parity.py", "test_agent.py", "test_env.py",
+                 "test_captured_constants.py", "test_curl.py", "test_drqv2.py", "test_cli.py", "test_seeds.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -18,11 +18,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cibc_jax import envs  # noqa: E402
-from test_parity import dm_rollout, one_step_from_states  # noqa: E402
+from test_parity import dm_dynamics, one_step_from_states  # noqa: E402
 
 
 def error(task: str, iterations: int, ls_iterations: int) -> float:
-    env, ref = envs.make(task, iterations=iterations, ls_iterations=ls_iterations), dm_rollout(task)
+    env, ref = envs.make(task, iterations=iterations, ls_iterations=ls_iterations), dm_dynamics(task)
 
     got = np.asarray(one_step_from_states(env, ref))
     return float(np.abs(got - ref["dyn_next"]).max())

@@ -139,6 +139,7 @@ def test_the_encoder_adversarial_step_decreases_l_total(state, batch):
     chex.assert_trees_all_equal(stepped.base.critic["q"], state.base.critic["q"])  # only G_f and W_s move
 
 
+@pytest.mark.slow
 def test_one_update_follows_algorithm_1s_order(batch):
     """Transfer nets first (against G_f as it was), then the encoder's adversarial step (against
     the new transfer nets), then the base's critic and actor (on G_f after its adversarial step)."""
@@ -285,6 +286,7 @@ def test_update_traces_once(state, batch):
     assert np.isfinite(float(metrics["critic_loss"]))
 
 
+@pytest.mark.slow
 def test_schedule_runs_each_part_when_due(batch):
     cibc = make_cibc(transfer_every=3, encoder_adv_every=2)
     s0 = cibc.init(jax.random.PRNGKey(1), OBS, A)
@@ -312,7 +314,8 @@ def _conv_count(ag, batch):
     return str(jax.make_jaxpr(ag.update)(s, batch, jax.random.PRNGKey(0))).count("conv_general_dilated"), s
 
 
-@pytest.mark.parametrize("style, content", [(None, None), (True, False), (False, True)])
+@pytest.mark.parametrize("style, content", [(None, None), pytest.param(True, False, marks=pytest.mark.slow),
+                                            pytest.param(False, True, marks=pytest.mark.slow)])
 def test_ablations_remove_networks_and_compute(batch, style, content):
     full_convs, full = _conv_count(CIBC, batch)
     ag = CIBC.base if style is None else make_cibc(style=style, content=content)

@@ -145,6 +145,7 @@ def test_the_contrastive_step_moves_the_encoder_by_two_adam_steps():
     assert np.mean(np.abs(kernel - 3) < 1e-2) > 0.2
 
 
+@pytest.mark.slow
 def test_the_contrastive_loss_is_curls_and_falls_with_its_steps():
     """The logits are z_a W z_pos^T with z_pos from the momentum (target) encoder; repeated
     contrastive steps on one batch lower the loss."""
@@ -167,6 +168,7 @@ def test_the_contrastive_loss_is_curls_and_falls_with_its_steps():
     assert losses[-1] < 0.5 * losses[0]
 
 
+@pytest.mark.slow
 def test_update_many_equals_updates_one_by_one_and_traces_once(state):
     batches = jax.tree.map(lambda *x: jnp.stack(x), *[make_batch(i) for i in range(4)])
     keys = jax.random.split(jax.random.PRNGKey(5), 4)
@@ -185,6 +187,7 @@ def test_update_many_equals_updates_one_by_one_and_traces_once(state):
     assert metrics["counts"]["actor_loss"].tolist() == [0, 1, 0, 1]
 
 
+@pytest.mark.slow
 def test_cibc_over_curl_takes_the_critics_encoder_as_g_f(state):
     cibc = agent.CIBC(CURL, CIBCConfig(transfer_channels=8, transfer_every=1, encoder_adv_every=1))
     s = cibc.init(jax.random.PRNGKey(0), OBS, A)

@@ -147,6 +147,7 @@ def test_act_deterministic_is_the_mean_and_exploration_follows_the_schedule(stat
     assert agent.count_params(policy) == agent.count_params((state.encoder, state.actor)) + 1
 
 
+@pytest.mark.slow
 def test_update_many_equals_updates_one_by_one_and_traces_once(state):
     batches = jax.tree.map(lambda *x: jnp.stack(x), *[make_batch(i, agent_steps=10 * i) for i in range(3)])
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
@@ -165,6 +166,7 @@ def test_update_many_equals_updates_one_by_one_and_traces_once(state):
     assert int(many.agent_steps) == 20
 
 
+@pytest.mark.slow
 def test_cibc_over_drqv2_uses_encoder_and_critic_trunk_as_g_f(state):
     cibc = agent.CIBC(DRQ, CIBCConfig(transfer_channels=8, transfer_every=1, encoder_adv_every=1))
     s = cibc.init(jax.random.PRNGKey(0), OBS, A)

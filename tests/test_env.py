@@ -86,6 +86,7 @@ def test_vmap_reset_and_step(env):
     assert len({tuple(np.asarray(q).round(6)) for q in states.data.qpos}) == 3
 
 
+@pytest.mark.slow
 def test_step_does_not_retrace(env):
     @jax.jit
     @chex.assert_max_traces(n=1)
@@ -201,26 +202,40 @@ def test_auto_reset_leaks_no_frames(short_env):
     assert not np.asarray(state.truncated).any() and np.asarray(state.info["step"]).tolist() == [1, 1]
 
 
+@pytest.mark.slow
 def test_reset_groups_restart_only_their_own_envs(short_env):
     """Envs 0-1 (one group) and 2-3 (another): a forced restart in the second group leaves the
     first group's states bit for bit and resets only the env that restarts (the other env of its
     group keeps its episode and its key); a group's reset is one cond of its own."""
     batched = envs.VmapAutoReset(short_env, num_envs=4, groups=[[0, 1], [2, 3]])
-    state = jax.jit(batched.reset)(jax.random.PRNGKey(3))
-    # One compiled step per wrapper (MJX compiles slowly on CPU): no restart is an all-False one.
-    alone = envs.VmapAutoReset(short_env, num_envs=4)
-    step, step_alone = jax.jit(batched.step), jax.jit(alone.step)
+    # Two compiled programs (MJX compiles slowly on CPU): the resets from given keys, and the
+    # grouped step, for which no restart is an all-False one.
+    reset, step = jax.jit(batched.reset_from_keys), jax.jit(batched.step)
+    state = reset(jax.random.split(jax.random.PRNGKey(3), 4))
     actions, nobody = jnp.full((4, 1), 0.5), jnp.zeros((4,), bool)
     state = step(state, actions, nobody)
     assert np.asarray(state.info["step"]).tolist() == [1, 1, 1, 1]
     restart = jnp.array([False, False, True, False])
-    grouped, single = step(state, actions, restart), step_alone(state, actions, restart)
-    stepped_only = step_alone(state, actions, nobody)
+    grouped, stepped_only = step(state, actions, restart), step(state, actions, nobody)
+    fresh = reset(jax.vmap(jax.random.split)(state.info["rng"])[:, 1])
+    # Compared on the host: indexing each of the state's many leaves on the device compiles a
+    # gather per leaf shape (~40 s cold).
+    grouped, stepped_only, fresh = jax.device_get((grouped, stepped_only, fresh))
+    at = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
     for i in (0, 1, 3):  # not restarted: as if nothing restarted anywhere, key included
-        chex.assert_trees_all_equal(jax.tree.map(lambda x: x[i], grouped), jax.tree.map(lambda x: x[i], stepped_only))
-    chex.assert_trees_all_equal(jax.tree.map(lambda x: x[2], grouped), jax.tree.map(lambda x: x[2], single))
+        chex.assert_trees_all_equal(at(grouped, i), at(stepped_only, i))
+    # The restarted env: a fresh episode from its own next key, which reports this step's flags and
+    # keeps the discarded step's observation as terminal_obs (a forced restart ends no episode: return 0).
+    expected = at(fresh, 2).replace(done=stepped_only.done[2], truncated=stepped_only.truncated[2],
+                                    reward=stepped_only.reward[2],
+                                    info={**at(fresh.info, 2), "terminal_obs": stepped_only.obs[2],
+                                          "terminal_return": np.zeros((), np.float32)})
+    chex.assert_trees_all_equal(at(grouped, 2), expected)
+    assert not np.array_equal(np.asarray(grouped.info["rng"][2]), np.asarray(state.info["rng"][2]))
     assert np.asarray(grouped.info["step"]).tolist() == [2, 2, 0, 2]
-    conds = lambda f: str(jax.make_jaxpr(f)(state, actions, restart)).count("cond[")  # noqa: E731
-    assert conds(batched.step) == conds(alone.step) + 1
+    # One cond per group: the grouped step has one more than the one-group wrapper's (traced only).
+    alone = envs.VmapAutoReset(short_env, num_envs=4)
+    grouped_conds = str(step.trace(state, actions, restart).jaxpr).count("cond[")
+    assert grouped_conds == str(jax.make_jaxpr(alone.step)(state, actions, restart)).count("cond[") + 1
     with pytest.raises(ValueError, match="disjoint"):
         envs.VmapAutoReset(short_env, num_envs=4, groups=[[0, 1], [1, 2, 3]])

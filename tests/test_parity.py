@@ -41,11 +41,15 @@ def _split(task: str) -> tuple[str, str]:
     return t.domain, t.name
 
 
-@functools.lru_cache(maxsize=None)
-def dm_rollout(task: str):
-    """States, actions and rewards of dm_control rollouts with random actions."""
+def _dm_env(task: str, seed: int = 0):
     domain, name = _split(task)
-    env = suite.load(domain, name, task_kwargs={"random": 0})
+    return suite.load(domain, name, task_kwargs={"random": seed})
+
+
+def _random_rollout(task: str, segment: bool):
+    """dm_control's env after two episodes of N_STATES // 2 random actions, the action stream and
+    what was recorded on the way (segmentations at PIXEL_STEPS where `segment`)."""
+    env = _dm_env(task)
     spec = env.action_spec()
     rng = np.random.default_rng(0)
     physics = env.physics
@@ -66,24 +70,43 @@ def dm_rollout(task: str):
         rec["act"].append(physics.data.act.copy())  # actuator activations (quadruped's filters)
         rec["reward"].append(float(ts.reward))
         rec["task_state"].append(_dm_task_state(physics, sources))
-        if i in PIXEL_STEPS:
+        if segment and i in PIXEL_STEPS:
             seg = physics.render(SEG_SIZE, SEG_SIZE, camera_id=ours(task).renderer.camera_id, segmentation=True)
             ids = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
             rec["seg"].append((i, ids))
+    return env, rng, rec
+
+
+@functools.lru_cache(maxsize=None)
+def dm_rollout(task: str):
+    """States, actions, rewards and segmentations of dm_control rollouts with random actions (what
+    the fast lane's reward, segmentation and timestep checks read). The one-step dynamics and the
+    reset distribution (slow lane) come from `dm_dynamics` and `dm_resets`, on demand."""
+    env, _, rec = _random_rollout(task, segment=True)
+    sources = ours(task).task_state_source
     out = {k: np.asarray(v) for k, v in rec.items() if k not in ("seg", "task_state")}
     out["seg"] = rec["seg"]
     out["task_state"] = {key: np.asarray([s[key] for s in rec["task_state"]]) for key in sources}
     out["control_timestep"] = env.control_timestep()
+    return out
 
-    # One-step dynamics from recorded states, stepped by dm_control from exactly that state:
-    # N_DYNAMICS states of the rollout, and up to N_CONTACT_STATES more in which something touches,
-    # from random rollouts of CONTACT_SEEDS seeds (a random rollout of some tasks, finger's, rarely
-    # makes contact, and without contacts the solver budget is never exercised; one seed's states
-    # missed errors that other seeds' quadruped states showed).
+
+@functools.lru_cache(maxsize=None)
+def dm_dynamics(task: str):
+    """The rollout and, from recorded states, one control step each, stepped by dm_control from
+    exactly that state: N_DYNAMICS states of the rollout, and up to N_CONTACT_STATES more in which
+    something touches, from random rollouts of CONTACT_SEEDS seeds (a random rollout of some tasks,
+    finger's, rarely makes contact, and without contacts the solver budget is never exercised; one
+    seed's states missed errors that other seeds' quadruped states showed)."""
+    out = dict(dm_rollout(task))
+    # The rollout again, without renders: dm_control's physics continues from where it ended (the
+    # solver's warm start included) and the actions from the same stream.
+    env, rng, _ = _random_rollout(task, segment=False)
+    spec, physics = env.action_spec(), env.physics
     starts = [((j * N_STATES) // N_DYNAMICS) for j in range(N_DYNAMICS)]
     states = [(out["qpos"][k], out["qvel"][k], out["act"][k]) for k in starts]
     for seed in range(CONTACT_SEEDS):
-        search = suite.load(domain, name, task_kwargs={"random": 100 + seed})
+        search = _dm_env(task, 100 + seed)
         search_rng, found, last = np.random.default_rng(100 + seed), 0, -CONTACT_EVERY
         search.reset()
         for t in range(CONTACT_SEARCH_STEPS):
@@ -109,16 +132,22 @@ def dm_rollout(task: str):
     for name, i in (("dyn_qpos", 0), ("dyn_qvel", 1), ("dyn_act", 2)):
         out[name] = np.asarray([state[i] for state in states])
     out["dyn_action"], out["dyn_next"], out["dyn_contacts"] = np.asarray(actions), np.asarray(nexts), contacts
+    return out
 
-    # Initial-state distribution.
+
+@functools.lru_cache(maxsize=None)
+def dm_resets(task: str):
+    """dm_control's initial-state distribution: N_RESETS resets of the rollouts' env (its two
+    episodes' resets first, so that the draws are the ones that followed the rollout)."""
+    env, sources = _dm_env(task), ours(task).task_state_source
+    env.reset(), env.reset()
     resets, reset_states = [], []
     for _ in range(N_RESETS):
         env.reset()
-        resets.append(physics.data.qpos.copy())
-        reset_states.append(_dm_task_state(physics, sources))
-    out["reset_qpos"] = np.asarray(resets)
-    out["reset_task_state"] = {key: np.asarray([s[key] for s in reset_states]) for key in sources}
-    return out
+        resets.append(env.physics.data.qpos.copy())
+        reset_states.append(_dm_task_state(env.physics, sources))
+    return {"reset_qpos": np.asarray(resets),
+            "reset_task_state": {key: np.asarray([s[key] for s in reset_states]) for key in sources}}
 
 
 def _dm_task_state(physics, sources):
@@ -148,11 +177,6 @@ def _figure(task: str, name: str, value: float) -> None:
     FIGURES.setdefault(task, {})[name] = float(value)
 
 
-def _task_state(ref, i):
-    """Task-state keywords for recorded state `i` (empty for tasks without task state)."""
-    return {key: jnp.asarray(values[i], jnp.float32) for key, values in ref["task_state"].items()}
-
-
 def test_every_task_state_key_has_a_dm_control_source():
     for task in envs.TASKS:
         env = ours(task)
@@ -164,17 +188,41 @@ def test_control_timestep_matches(task):
     assert ours(task).control_timestep == pytest.approx(dm_rollout(task)["control_timestep"])
 
 
-@pytest.mark.parametrize("task", envs.TASKS)
-def test_reward_parity(task):
+def _domain_tasks(task: str) -> tuple[str, ...]:
+    """The tasks of `task`'s dm_control domain (walker's stand, walk and run share one model)."""
+    return tuple(t for t in envs.TASKS if _split(t)[0] == _split(task)[0])
+
+
+@functools.lru_cache(maxsize=None)
+def our_forward_outputs(task: str):
+    """Our rewards at every recorded state and our segmentations at the PIXEL_STEPS states, from one
+    compiled program per task: physics data from (qpos, qvel, ctrl, task state), then the reward and
+    the render (mj_forward compiled once for both checks: the fast lane's largest compile).
+
+    The program computes the reward of every task of the domain on this task's data, so that the
+    tasks of one domain with the same model and task state (walker's three, hopper's two, ...) build
+    the same program and the second one loads it from the compilation cache; each task's check reads
+    its own reward."""
     env, ref = ours(task), dm_rollout(task)
+    pixel_steps = np.asarray([i for i, _ in ref["seg"]])
+    domain = _domain_tasks(task)
+    rewards_of = [ours(t).reward for t in domain]
 
     @jax.jit
-    @jax.vmap
-    def reward(qpos, qvel, ctrl, task_state):
-        return env.reward(env.data_from_state(qpos, qvel, ctrl, **task_state))
+    def outputs(qpos, qvel, ctrl, task_state):
+        data = jax.vmap(lambda q, v, c, t: env.data_from_state(q, v, c, **t))(qpos, qvel, ctrl, task_state)
+        segmentation = jax.vmap(env.render_segmentation)(jax.tree.map(lambda x: x[pixel_steps], data))
+        return [jax.vmap(reward)(data) for reward in rewards_of], segmentation
 
     task_state = {key: jnp.asarray(v, jnp.float32) for key, v in ref["task_state"].items()}
-    got = np.asarray(reward(*(jnp.asarray(ref[k], jnp.float32) for k in ("qpos", "qvel", "ctrl")), task_state))
+    rewards, segmentation = outputs(*(jnp.asarray(ref[k], jnp.float32) for k in ("qpos", "qvel", "ctrl")), task_state)
+    return np.asarray(rewards[domain.index(task)]), dict(zip(pixel_steps.tolist(), np.asarray(segmentation)))
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_reward_parity(task):
+    ref = dm_rollout(task)
+    got, _ = our_forward_outputs(task)
     assert len(got) >= 50
     _figure(task, "reward_max_abs_error", np.abs(got - ref["reward"]).max())
     np.testing.assert_allclose(got, ref["reward"], atol=1e-4)
@@ -204,7 +252,7 @@ def one_step_from_states(env, ref, chunk: int = 8):
 @pytest.mark.slow
 @pytest.mark.parametrize("task", envs.TASKS)
 def test_dynamics_parity(task):
-    env, ref = ours(task), dm_rollout(task)
+    env, ref = ours(task), dm_dynamics(task)
     got = one_step_from_states(env, ref)
     err = np.abs(got - ref["dyn_next"]).max()
     _figure(task, "dynamics_max_abs_dqpos", err)
@@ -218,14 +266,10 @@ def test_dynamics_parity(task):
 def test_segmentation_parity(task):
     env, ref = ours(task), dm_rollout(task)
     assert env.renderer.height == SEG_SIZE
-
-    @jax.jit
-    def segment(qpos, qvel, task_state):
-        return env.render_segmentation(env.data_from_state(qpos, qvel, **task_state))
-
+    _, ours_by_step = our_forward_outputs(task)
+    assert sorted(ours_by_step) == list(PIXEL_STEPS)
     for i, expected in ref["seg"]:
-        got = np.asarray(segment(jnp.asarray(ref["qpos"][i], jnp.float32), jnp.asarray(ref["qvel"][i], jnp.float32),
-                                 _task_state(ref, i)))
+        got = ours_by_step[i]
         agreement = (got == expected).mean()
         FIGURES.setdefault(task, {})["segmentation_min_agreement"] = min(
             agreement, FIGURES.get(task, {}).get("segmentation_min_agreement", 1.0))
@@ -248,7 +292,7 @@ def _assert_same_distribution(ours_samples, ref_samples, what):
 @pytest.mark.slow
 @pytest.mark.parametrize("task", envs.TASKS)
 def test_reset_distribution_parity(task):
-    env, ref = ours(task), dm_rollout(task)
+    env, ref = ours(task), dm_resets(task)
 
     @jax.jit
     def initial(keys):

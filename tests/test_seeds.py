@@ -17,7 +17,8 @@ CIBC = make_cibc(transfer_every=2, encoder_adv_every=2)
 
 @pytest.fixture(scope="module")
 def states():
-    return seeds.init_seeds(CIBC, jax.random.split(jax.random.PRNGKey(3), 2), OBS, A)
+    # One compiled program: op by op, the vmapped init compiles ~150 small ones (~40 s cold).
+    return jax.jit(lambda keys: seeds.init_seeds(CIBC, keys, OBS, A))(jax.random.split(jax.random.PRNGKey(3), 2))
 
 
 @pytest.fixture(scope="module")
@@ -26,6 +27,7 @@ def batches():
     return jax.tree.map(lambda x: jnp.stack([x, x[::-1]]), batch)
 
 
+@pytest.mark.slow
 def test_init_seeds_stacks_independent_agents_with_one_counter(states):
     assert states.step.shape == () and states.base.step.shape == ()
     kernel = states.base.critic["encoder"]["conv0"]["kernel"]
@@ -89,6 +91,7 @@ def test_seed_loop_equals_each_seed_alone(states, batches, kind, conv):
         seeds.over_seeds("pmap", CIBC.update, CIBC.shared_axes)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", seeds.KINDS)
 def test_act_over_seeds_uses_each_seeds_agent(states, batches, kind):
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
