@@ -197,26 +197,36 @@ def _domain_tasks(task: str) -> tuple[str, ...]:
 def our_forward_outputs(task: str):
     """Our rewards at every recorded state and our segmentations at the PIXEL_STEPS states, from one
     compiled program per task: physics data from (qpos, qvel, ctrl, task state), then the reward and
-    the render (mj_forward compiled once for both checks: the fast lane's largest compile).
+    the render (mj_forward traced and compiled once for both checks: the fast lane's largest cost).
 
     The program computes the reward of every task of the domain on this task's data, so that the
     tasks of one domain with the same model and task state (walker's three, hopper's two, ...) build
     the same program and the second one loads it from the compilation cache; each task's check reads
     its own reward."""
     env, ref = ours(task), dm_rollout(task)
-    pixel_steps = np.asarray([i for i, _ in ref["seg"]])
+    pixel_steps = [i for i, _ in ref["seg"]]
     domain = _domain_tasks(task)
     rewards_of = [ours(t).reward for t in domain]
 
     @jax.jit
-    def outputs(qpos, qvel, ctrl, task_state):
-        data = jax.vmap(lambda q, v, c, t: env.data_from_state(q, v, c, **t))(qpos, qvel, ctrl, task_state)
-        segmentation = jax.vmap(env.render_segmentation)(jax.tree.map(lambda x: x[pixel_steps], data))
-        return [jax.vmap(reward)(data) for reward in rewards_of], segmentation
+    def outputs(qpos, qvel, ctrl, task_state, rendered):
+        # State by state (lax.map: a third cheaper to trace and compile than vmap here), the render
+        # only where `rendered`.
+        def one(state):
+            q, v, c, t, render = state
+            data = env.data_from_state(q, v, c, **t)
+            blank = jax.eval_shape(env.render_segmentation, data)
+            segmentation = jax.lax.cond(render, env.render_segmentation,
+                                        lambda _: jnp.zeros(blank.shape, blank.dtype), data)
+            return [reward(data) for reward in rewards_of], segmentation
+        return jax.lax.map(one, (qpos, qvel, ctrl, task_state, rendered))
 
     task_state = {key: jnp.asarray(v, jnp.float32) for key, v in ref["task_state"].items()}
-    rewards, segmentation = outputs(*(jnp.asarray(ref[k], jnp.float32) for k in ("qpos", "qvel", "ctrl")), task_state)
-    return np.asarray(rewards[domain.index(task)]), dict(zip(pixel_steps.tolist(), np.asarray(segmentation)))
+    rendered = np.isin(np.arange(len(ref["qpos"])), pixel_steps)
+    rewards, segmentation = outputs(*(jnp.asarray(ref[k], jnp.float32) for k in ("qpos", "qvel", "ctrl")),
+                                    task_state, jnp.asarray(rendered))
+    segmentation = np.asarray(segmentation)
+    return np.asarray(rewards[domain.index(task)]), {i: segmentation[i] for i in pixel_steps}
 
 
 @pytest.mark.parametrize("task", envs.TASKS)
