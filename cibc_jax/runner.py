@@ -345,8 +345,9 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                 # The projection from the first timed chunk of updates (one iteration: the warm-up's speed says nothing).
                 if not projected and not warming and iteration > start_iteration:
                     remaining = left
-                    say(f"note: {n * schedule.frames_per_iteration / seconds:.0f} frames/s per seed over the first "
-                        f"{n} iteration(s) with updates; projected {remaining / 60:.1f} more minutes to "
+                    say(f"note: {n * schedule.frames_per_iteration / seconds:.3g} frames/s per seed over the first "
+                        f"{n} iteration(s) with updates ({seconds:.0f} s); "
+                        f"projected {remaining / 60:.1f} more minutes to "
                         f"{schedule.frames(schedule.total_iterations)} frames")
                     if not accelerator and remaining > CPU_HOURS_WARNING * 3600:
                         say(f"note: that is {remaining / 3600:.0f} hours on this CPU. A CPU-sized run that finishes "
