@@ -104,6 +104,14 @@ def check_finite(stats, checkpoint: str | None) -> None:
             raise TrainingError(f"NaN in {name} (seeds {bad.tolist()}){where}")
 
 
+def clock(seconds: float) -> str:
+    """A duration as H:MM:SS, with whole days in front past one ('14d 12:02:07'): a CPU run's time
+    left is weeks, and a plain clock wraps at 24 hours."""
+    days, rest = divmod(int(round(seconds)), 86400)
+    text = time.strftime("%H:%M:%S", time.gmtime(rest))
+    return f"{days}d {text}" if days else text
+
+
 class _Progress:
     """The progress bar. Its time left is ours, from the speed of update iterations: tqdm's own
     would average in the random warm-up, which runs far faster than the updates that follow."""
@@ -121,11 +129,11 @@ class _Progress:
             return
         post = {"phase": phase}
         if fps:
-            post["fps/seed"] = f"{fps:.0f}"
+            post["fps/seed"] = f"{fps:.3g}"
         if last_eval is not None:
             post["eval"] = f"{last_eval:.0f}"
         post["left"] = "after warm-up" if phase == "warm-up" else (
-            time.strftime("%H:%M:%S", time.gmtime(left_seconds)) if left_seconds is not None else "timing")
+            clock(left_seconds) if left_seconds is not None else "timing")
         self.bar.set_postfix(post)
         self.bar.update(frames)
 
@@ -183,6 +191,23 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
     env = envs.make(cfg.task, **cfg.env_kwargs())
     check_replay_fits(cfg, env, used)
     return used, run, schedule, env
+
+
+# The first iteration of updates says a lower bound on the time left once it has run this long.
+FIRST_UPDATE_NOTE_SECONDS = 40.0
+
+
+def first_update_note(elapsed: float, iterations_left: int, total_frames: int, accelerator: bool) -> str:
+    """What is known `elapsed` seconds into the first iteration of updates, with `iterations_left`
+    iterations (that one included) to go: each takes at least as long, so the rest at least that many times."""
+    bound = elapsed * iterations_left
+    when = f"{bound / 3600:.1f} hours" if bound >= 3600 else f"{bound / 60:.0f} minutes"
+    note = (f"note: the first iteration of updates is still running after {elapsed:.0f} s; if each of the "
+            f"{iterations_left} left takes as long, at least {when} more to {total_frames} frames "
+            f"(the projection follows when it ends)")
+    if not accelerator and bound > CPU_HOURS_WARNING * 3600:
+        note += (f". A CPU-sized run that finishes in minutes: {CPU_SIZED_FLAGS} (README: 'How long things take')")
+    return note
 
 
 def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progress: bool = True,
@@ -310,6 +335,17 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     device_label = f"{used[0].platform} {used[0].device_kind}" + (f" x{len(used)}" if len(used) > 1 else "")
     rows, last_eval, estimate, size = [], None, None, 1
     interval_start, interval_iteration, projected = time.perf_counter(), iteration, False
+    noted = []  # the lower bound said while the first iteration of updates runs
+
+    def slow_first(t0: float, at: int) -> None:
+        """While the first iteration of updates runs past FIRST_UPDATE_NOTE_SECONDS (a CPU: one
+        update of a default run takes minutes), a lower bound on the time left, said once."""
+        elapsed = time.perf_counter() - t0
+        if noted or elapsed < FIRST_UPDATE_NOTE_SECONDS:
+            return
+        noted.append(elapsed)
+        say(first_update_note(elapsed, schedule.total_iterations - at, schedule.frames(schedule.total_iterations),
+                              accelerator))
     bar = _Progress(schedule.frames(schedule.total_iterations), schedule.frames(iteration), progress)
     end = schedule.total_iterations if stop_after_iterations is None else min(
         schedule.total_iterations, iteration + stop_after_iterations)
@@ -328,7 +364,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
             n = max(1, min(n, size if estimate is None else max(1, int(cfg.chunk_seconds / estimate)), 4 * size))
             t0 = time.perf_counter()
             carry = compiled(carry, jnp.int32(n), jnp.bool_(training))
-            stopping.wait(carry.iteration)
+            first_updates = training and not projected and iteration >= warm_end
+            stopping.wait(carry.iteration, on_poll=(lambda _: slow_first(t0, iteration)) if first_updates else None)
             seconds = time.perf_counter() - t0
             size, estimate = n, seconds / n
             if training:
@@ -349,7 +386,7 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                         f"{n} iteration(s) with updates ({seconds:.0f} s); "
                         f"projected {remaining / 60:.1f} more minutes to "
                         f"{schedule.frames(schedule.total_iterations)} frames")
-                    if not accelerator and remaining > CPU_HOURS_WARNING * 3600:
+                    if not accelerator and remaining > CPU_HOURS_WARNING * 3600 and not noted:
                         say(f"note: that is {remaining / 3600:.0f} hours on this CPU. A CPU-sized run that finishes "
                             f"in minutes: {CPU_SIZED_FLAGS} (README: 'How long things take')")
                     projected = True

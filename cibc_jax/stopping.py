@@ -56,12 +56,16 @@ class StopRequests:
         return False
 
 
-def wait(tree, poll_seconds: float = 0.05):
+def wait(tree, poll_seconds: float = 0.05, on_poll=None):
     """Block until every array in `tree` is computed, returning to Python every `poll_seconds`
-    so that signal handlers run (a plain block would defer them to the chunk's end)."""
+    so that signal handlers run (a plain block would defer them to the chunk's end).
+    `on_poll(seconds)`, if given, is called at each return with the seconds waited so far."""
     leaves = [x for x in jax.tree.leaves(tree) if hasattr(x, "is_ready")]
+    start = time.perf_counter()
     while not all(x.is_ready() for x in leaves):
         time.sleep(poll_seconds)
+        if on_poll is not None:
+            on_poll(time.perf_counter() - start)
     return tree
 
 

@@ -5,7 +5,8 @@
 A tiny cartpole run (the SAC base: the smallest real program) is trained to its end; a copy is
 extended 800 -> 1600 frames, which needs more evaluation cohorts (episodes of 125 agent steps,
 an evaluation every 25 iterations). For each run and each kind of damage, a copy has its newest
-checkpoint damaged and is resumed to its end. Everything `runner.train` says goes to stderr, a
+checkpoint damaged and is resumed to its end. The extension's own record says whether the rows so
+far stayed, where it evaluated and what its config and newest checkpoint say. Everything `runner.train` says goes to stderr, a
 "== CASE" line before each case; one JSON line per case on stdout: the frame it resumed from,
 whether its rows equal the undamaged run's, and its exit. Then every checkpoint of one copy is
 damaged and the CLI is asked to extend it (exit 2).
@@ -74,7 +75,12 @@ def main(work: str) -> int:
     shutil.copytree(fresh, extended)
     print("== extending 800 -> 1600", file=sys.stderr, flush=True)
     longer = runner.train(LONGER, extended, resume=True, progress=False, tensorboard=False)
-    print(json.dumps({"extension": "800->1600", "complete": longer.complete, "frames": longer.frames}), flush=True)
+    before, after = as_logged(rd.read_rows(fresh)), as_logged(rd.read_rows(extended))
+    print(json.dumps({"extension": "800->1600", "complete": longer.complete, "frames": longer.frames,
+                      "rows_kept": [r for r in after if r["frames"] <= RUN.frames] == before,
+                      "eval_frames": [r["frames"] for r in after if r["kind"] == "eval"],
+                      "config_frames": rd.RunDir(extended).read_config().frames,
+                      "last_checkpoint": rd.RunDir(extended).checkpoints()[-1][0]}), flush=True)
     for label, source, cfg, result in (("fresh", fresh, RUN, full), ("extended", extended, LONGER, longer)):
         reference = as_logged(rd.read_rows(source))
         checkpoints = rd.RunDir(source).checkpoints()

@@ -39,8 +39,11 @@ def test_every_kind_of_damage_resumes_from_the_older_checkpoint_with_one_warning
     for text in (out, err):
         assert "Traceback" not in text and "Exception ignored" not in text, text[-3000:]
     records = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    # The extension kept the rows so far, evaluated on the same grid to the new end (50 -> 100
+    # iterations of 16 frames, every 25), and its config and newest checkpoint say 1600 frames.
     extension = records[0]
-    assert extension == {"extension": "800->1600", "complete": True, "frames": 1600}
+    assert extension == {"extension": "800->1600", "complete": True, "frames": 1600, "rows_kept": True,
+                         "eval_frames": [0, 400, 800, 1200, 1600], "config_frames": 1600, "last_checkpoint": 100}
     cases = [r for r in records if "resumed_at" in r]
     assert len(cases) == 2 * 8
     for case in cases:

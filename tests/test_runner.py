@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 import shutil
+import time
 
 import chex
 import jax
@@ -34,8 +35,9 @@ def full_run(tmp_path_factory):
 
 def test_the_projection_comes_from_the_first_iteration_of_updates(full_run):
     """No time left is said during the random warm-up (its speed says nothing of the updates'); the
-    projection follows the first timed iteration with updates (a CPU iteration of a default run is
-    one update: seconds to a minute), and says so."""
+    projection follows the first timed iteration with updates, and says so. (A CPU iteration of a
+    default run is one update and takes minutes: the note it says while running is tested with the
+    slow agent below.)"""
     notes = [m for m in SAID if m.startswith("note:")]
     warm = [i for i, m in enumerate(notes) if "warm-up done at frame 496" in m]   # iterations 0..30 of 16 frames: update 1 is in 31
     projected = [i for i, m in enumerate(notes) if "projected" in m]
@@ -169,6 +171,7 @@ class RandomAgent:
     config: tuple = ()
     batch_spec: BatchSpec = BatchSpec(keys=("reward",))
     update_block: int = 1
+    update_seconds: float = 0.3
 
     def init(self, key, obs_shape, action_size):
         return {"key": key, "updates": jnp.zeros((), jnp.int32), "action_size": jnp.zeros((action_size,))}
@@ -181,6 +184,7 @@ class RandomAgent:
         return jnp.zeros(shape) if deterministic else jax.random.uniform(key, shape, minval=-1, maxval=1)
 
     def update(self, state, batch, key):
+        jax.debug.callback(lambda: time.sleep(self.update_seconds))  # a slow update, as on a CPU
         return {**state, "updates": state["updates"] + 1}, {"mean_reward": jnp.mean(batch["reward"])}
 
     def update_many(self, state, batches, keys):
@@ -190,13 +194,23 @@ class RandomAgent:
         return jax.tree.map(lambda _: 0, state)
 
 
-def test_a_second_agent_plugs_into_the_loop_with_one_update_every_other_iteration(tmp_path):
+def test_a_second_agent_plugs_into_the_loop_with_one_update_every_other_iteration(tmp_path, monkeypatch):
+    """Also: a slow first iteration of updates (0.3 s here, minutes on a CPU at default sizes) says a
+    lower bound on the time left while it runs, once, before the projection."""
     # One env and 0.5 updates per agent step (DrQ-v2's rate): one update every other iteration.
     cfg = dataclasses.replace(TINY, seeds=1, num_envs=1, frames=256, eval_every=256, ckpt_every=256, eval_episodes=1,
                               init_steps=8, updates_per_step=0.5)
     out = str(tmp_path / "random")
-    result = runner.train(cfg, out, agent=RandomAgent(), progress=False, say=lambda _: None)
+    monkeypatch.setattr(runner, "FIRST_UPDATE_NOTE_SECONDS", 0.1)
+    said = []
+    result = runner.train(cfg, out, agent=RandomAgent(), progress=False, say=said.append)
     assert result.complete
+    notes = [m for m in said if m.startswith("note:")]
+    running = [i for i, m in enumerate(notes) if "still running after" in m]
+    warm = [i for i, m in enumerate(notes) if "warm-up done at frame 56" in m]  # iteration 7 is the first to update
+    projected = [i for i, m in enumerate(notes) if "projected" in m]
+    assert len(running) == 1 and warm[0] < running[0] < projected[0], notes
+    assert "if each of the 25 left takes as long" in notes[running[0]]  # iterations 7..31
     train_row = [r for r in result.rows if r["kind"] == "train"][-1]
     assert set(train_row) >= {"mean_reward", "train_return"}
     assert 0 < train_row["mean_reward"][0] <= 8  # cartpole rewards, 8 control steps per agent step
@@ -268,26 +282,20 @@ def test_evaluate_from_a_checkpoint_reads_the_agents_and_writes_returns_and_a_vi
     assert exit_.value.code == 2 and err.count("\n") == 1 and err.startswith("error: argument --episodes")
 
 
-def test_a_finished_run_extends_with_more_frames_and_says_when_it_is_complete(full_run, tmp_path, capsys):
-    """`--resume RUN --frames N` (N larger): the rows so far stay, training continues to N, the
-    config records N; a finished run with nothing to extend says so before building anything."""
+def test_a_finished_run_says_it_is_complete_and_extends_only_with_more_frames(full_run, tmp_path, capsys):
+    """A finished run with nothing to extend says so before building anything; another flag than
+    --frames is refused. (Extending itself, rows kept, the grid continued and the config and
+    checkpoints saying N, runs in tests/test_checkpoints.py on a run whose evaluations overlap.)"""
     from cibc_jax import cli
     out, first = full_run
     copy = str(tmp_path / "extended")
     shutil.copytree(out, copy)
+    before = rd.read_rows(copy)
     assert cli.main(["--resume", copy, "--no-progress"]) == 0
     assert "already complete (2048 frames)" in capsys.readouterr().out
-    before = as_logged(rd.read_rows(copy))
-    longer = dataclasses.replace(TINY, frames=3072)
-    result = runner.train(longer, copy, resume=True, progress=False, say=lambda _: None)
-    assert result.complete and result.frames == 3072
-    rows = as_logged(rd.read_rows(copy))
-    assert [r for r in rows if r["frames"] <= 2048] == before
-    assert [r["frames"] for r in rows if r["kind"] == "eval"] == [0, 1024, 2048, 3072]
-    assert rd.RunDir(copy).read_config().frames == 3072
-    assert rd.RunDir(copy).checkpoints()[-1][0] == 192
     assert cli.main(["--resume", copy, "--frames", "4096", "--batch-size", "16", "--no-progress"]) == 2
     assert "only a larger --frames extends a run" in capsys.readouterr().err
+    assert rd.read_rows(copy) == before and rd.RunDir(copy).read_config() == TINY  # nothing touched
 
 
 def _events(directory):

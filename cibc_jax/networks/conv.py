@@ -6,6 +6,14 @@ convolution, which GPU libraries run slowly. `SeedwiseConv` has `nn.Conv`'s para
 computes the same function; under `vmap` with batched weights its forward and both gradients
 run as one ordinary convolution per seed inside the batched program, so every other op of a
 seed-batched update (dense layers, LayerNorm, Adam, the losses) still runs once for all seeds.
+
+`Conv` is `nn.Conv` with its gradients written as convolutions in the canonical NHWC/HWIO
+layout, for the CPU backend: inside a while loop (the training chunk, `lax.map` over seeds)
+XLA:CPU runs the gradient convolutions JAX emits (input-gradient kernels laid out `01oi`, weight
+gradients `f01b_i01o->01bf`) 10-30x slower than the same convolutions in canonical form (measured
+2026-12-18, 2 cores: a 3x3x32x32 conv's gradients at B=32, 15x15 under `lax.map` over 2 seeds
+198 ms -> 14 ms; B=128, 41x41: 18.7 s -> 0.6 s). Its values are `nn.Conv`'s (float rounding).
+`make_conv("xla", ...)` gives it on the CPU backend and `nn.Conv` elsewhere.
 """
 from __future__ import annotations
 
@@ -77,9 +85,78 @@ class SeedwiseConv(nn.Module):
         return y + bias.astype(self.dtype)
 
 
+def _pads(x_shape, kernel_shape, strides, padding):
+    """Explicit (low, high) pads per spatial dim for 'VALID', 'SAME' or explicit pairs."""
+    if isinstance(padding, str):
+        return [tuple(p) for p in jax.lax.padtype_to_pads(x_shape[1:3], kernel_shape[:2], strides, padding)]
+    return [tuple(p) for p in padding]
+
+
+@functools.lru_cache(maxsize=None)
+def canonical_grad_conv(strides: tuple, padding) -> Callable:
+    """`conv(x, kernel)`: `lax.conv_general_dilated` (NHWC, HWIO) whose gradients are convolutions
+    in that same canonical layout (see the module docstring):
+
+    - input: the output cotangent dilated by the stride and padded by (k - 1 - low, the rest),
+      against the kernel flipped in space with its in/out channels swapped;
+    - kernel: the padded input with channels as batch and batch as features, against the output
+      cotangent as a window (dilated by the stride) with batch as its in-features.
+    """
+
+    def plain(x, kernel):
+        return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=DIMENSIONS)
+
+    def backward(res, g):
+        x, kernel = res
+        kh, kw = kernel.shape[:2]
+        pads = _pads(x.shape, kernel.shape, strides, padding)
+        flipped = jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2)
+        grad_pads = []
+        for d, k in enumerate((kh, kw)):
+            before = k - 1 - pads[d][0]
+            grad_pads.append((before, x.shape[1 + d] + k - 1 - ((g.shape[1 + d] - 1) * strides[d] + 1) - before))
+        dx = jax.lax.conv_general_dilated(g, flipped.astype(g.dtype), (1, 1), grad_pads, lhs_dilation=strides,
+                                          dimension_numbers=DIMENSIONS)
+        padded = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+        dk = jax.lax.conv_general_dilated(padded.transpose(3, 1, 2, 0), g.transpose(1, 2, 0, 3).astype(x.dtype),
+                                          (1, 1), "VALID", rhs_dilation=strides, dimension_numbers=DIMENSIONS)
+        return dx.astype(x.dtype), dk[:, :kh, :kw, :].transpose(1, 2, 0, 3).astype(kernel.dtype)
+
+    @jax.custom_vjp
+    def conv(x, kernel):
+        return plain(x, kernel)
+
+    conv.defvjp(lambda x, kernel: (plain(x, kernel), (x, kernel)), backward)
+    return conv
+
+
+class Conv(nn.Module):
+    """`nn.Conv(features, kernel_size, strides, padding, dtype, kernel_init, bias_init)`: the same
+    parameters and function, its gradients in canonical layout (`canonical_grad_conv`). Named
+    like `nn.Conv`, so that unnamed instances get `nn.Conv`'s names (Conv_0, ...)."""
+    features: int
+    kernel_size: Sequence[int] = (3, 3)
+    strides: Sequence[int] = (1, 1)
+    padding: str = "VALID"
+    dtype: jnp.dtype = jnp.float32
+    kernel_init: Callable = nn.initializers.lecun_normal()
+    bias_init: Callable = nn.initializers.zeros
+
+    @nn.compact
+    def __call__(self, x):
+        kh, kw = self.kernel_size
+        kernel = self.param("kernel", self.kernel_init, (kh, kw, x.shape[-1], self.features))
+        bias = self.param("bias", self.bias_init, (self.features,))
+        conv = canonical_grad_conv(tuple(self.strides), self.padding)
+        return conv(x.astype(self.dtype), kernel.astype(self.dtype)) + bias.astype(self.dtype)
+
+
 def make_conv(impl: str, features: int, strides=(1, 1), padding: str = "VALID", dtype=jnp.float32,
-              name: str | None = None) -> nn.Module:
-    """The conv module an `impl` names: 'xla' (`nn.Conv`) or 'seedwise' (`SeedwiseConv`)."""
+              name: str | None = None, **init) -> nn.Module:
+    """The conv module an `impl` names: 'xla' (`nn.Conv`; `Conv` on the CPU backend, whose own
+    gradient convolutions are slow inside loops) or 'seedwise' (`SeedwiseConv`). `init`:
+    `kernel_init` / `bias_init` for 'xla'."""
     if impl == "seedwise":
         return SeedwiseConv(features, (3, 3), tuple(strides), padding, dtype, name=name)
-    return nn.Conv(features, (3, 3), strides=tuple(strides), padding=padding, dtype=dtype, name=name)
+    module = Conv if jax.default_backend() == "cpu" else nn.Conv
+    return module(features, (3, 3), strides=tuple(strides), padding=padding, dtype=dtype, name=name, **init)

@@ -15,6 +15,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from cibc_jax.networks.conv import make_conv
+
 _LINEAR = dict(kernel_init=nn.initializers.orthogonal(1.0), bias_init=nn.initializers.zeros)
 
 
@@ -43,8 +45,8 @@ class CURLConvs(nn.Module):
         x = x.astype(self.dtype) / 255 if x.dtype == jnp.uint8 else x.astype(self.dtype)
         for i in range(self.num_layers):
             stride = 2 if i == 0 else 1
-            x = nn.relu(nn.Conv(self.num_filters, (3, 3), strides=(stride, stride), padding="VALID", dtype=self.dtype,
-                                kernel_init=delta_orthogonal(), bias_init=nn.initializers.zeros, name=f"conv{i}")(x))
+            x = nn.relu(make_conv("xla", self.num_filters, (stride, stride), "VALID", self.dtype, name=f"conv{i}",
+                                  kernel_init=delta_orthogonal(), bias_init=nn.initializers.zeros)(x))
         return x.reshape(batch_shape + (-1,)).astype(jnp.float32)
 
 

@@ -11,6 +11,8 @@ import math
 import flax.linen as nn
 import jax.numpy as jnp
 
+from cibc_jax.networks.conv import make_conv
+
 _LINEAR = dict(kernel_init=nn.initializers.orthogonal(1.0), bias_init=nn.initializers.zeros)
 _CONV = dict(kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)), bias_init=nn.initializers.zeros)
 
@@ -28,8 +30,8 @@ class DrQEncoder(nn.Module):
         x = x.reshape((-1,) + x.shape[-3:])
         x = (x.astype(self.dtype) / 255 if x.dtype == jnp.uint8 else x.astype(self.dtype)) - 0.5
         for i, stride in enumerate((2, 1, 1, 1)):
-            x = nn.relu(nn.Conv(self.num_filters, (3, 3), strides=(stride, stride), padding="VALID",
-                                dtype=self.dtype, name=f"conv{i}", **_CONV)(x))
+            x = nn.relu(make_conv("xla", self.num_filters, (stride, stride), "VALID", self.dtype, name=f"conv{i}",
+                                  **_CONV)(x))
         return x.reshape(batch_shape + (-1,)).astype(jnp.float32)
 
 
