@@ -238,16 +238,24 @@ def test_reward_parity(task):
     np.testing.assert_allclose(got, ref["reward"], atol=1e-4)
 
 
-def one_step_from_states(env, ref, chunk: int = 8):
-    """qpos after one control step from each recorded state, `chunk` states per vmapped call (one
-    vmap over all ~90 states of quadruped deadlocked XLA's CPU runtime, twice, with every thread
-    waiting; chunks of 8 do not)."""
+@functools.lru_cache(maxsize=None)
+def _control_step_program(env):
+    """One jitted program per env (the touch-down test reuses the dynamics test's: tracing and
+    compiling quadruped's step costs ~50 s, and a second trace lowers with other private function
+    names, so the persistent cache misses it)."""
     @jax.jit
     @jax.vmap
     def step(qpos, qvel, act, action):
         data = env.data_from_state(qpos, qvel, act=act)
         return env.sim.control_step(data, action).qpos
+    return step
 
+
+def one_step_from_states(env, ref, chunk: int = 8):
+    """qpos after one control step from each recorded state, `chunk` states per vmapped call (one
+    vmap over all ~90 states of quadruped deadlocked XLA's CPU runtime, twice, with every thread
+    waiting; chunks of 8 do not)."""
+    step = _control_step_program(env)
     inputs = [np.asarray(ref[name], np.float32) for name in ("dyn_qpos", "dyn_qvel", "dyn_act", "dyn_action")]
     n = len(inputs[0])
     out = []

@@ -171,7 +171,6 @@ class RandomAgent:
     config: tuple = ()
     batch_spec: BatchSpec = BatchSpec(keys=("reward",))
     update_block: int = 1
-    update_seconds: float = 0.3
 
     def init(self, key, obs_shape, action_size):
         return {"key": key, "updates": jnp.zeros((), jnp.int32), "action_size": jnp.zeros((action_size,))}
@@ -184,7 +183,6 @@ class RandomAgent:
         return jnp.zeros(shape) if deterministic else jax.random.uniform(key, shape, minval=-1, maxval=1)
 
     def update(self, state, batch, key):
-        jax.debug.callback(lambda: time.sleep(self.update_seconds))  # a slow update, as on a CPU
         return {**state, "updates": state["updates"] + 1}, {"mean_reward": jnp.mean(batch["reward"])}
 
     def update_many(self, state, batches, keys):
@@ -195,13 +193,23 @@ class RandomAgent:
 
 
 def test_a_second_agent_plugs_into_the_loop_with_one_update_every_other_iteration(tmp_path, monkeypatch):
-    """Also: a slow first iteration of updates (0.3 s here, minutes on a CPU at default sizes) says a
-    lower bound on the time left while it runs, once, before the projection."""
+    """Also: a first iteration of updates that runs past FIRST_UPDATE_NOTE_SECONDS says a lower bound
+    on the time left while it runs, once, before the projection. (Here every wait for a chunk of
+    updates polls once after 0.15 s, as a slow chunk's wait would; stopping.wait's own polling is
+    tests/test_stopping.py's.)"""
     # One env and 0.5 updates per agent step (DrQ-v2's rate): one update every other iteration.
     cfg = dataclasses.replace(TINY, seeds=1, num_envs=1, frames=256, eval_every=256, ckpt_every=256, eval_episodes=1,
                               init_steps=8, updates_per_step=0.5)
     out = str(tmp_path / "random")
     monkeypatch.setattr(runner, "FIRST_UPDATE_NOTE_SECONDS", 0.1)
+    wait = runner.stopping.wait
+
+    def slow_wait(tree, on_poll=None):
+        if on_poll is not None:
+            time.sleep(0.15)
+            on_poll(0.15)
+        return wait(tree, on_poll=on_poll)
+    monkeypatch.setattr(runner.stopping, "wait", slow_wait)
     said = []
     result = runner.train(cfg, out, agent=RandomAgent(), progress=False, say=said.append)
     assert result.complete
