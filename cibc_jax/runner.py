@@ -150,6 +150,7 @@ def _say(message: str) -> None:
 CPU_HOURS_WARNING = 3
 CPU_SIZED_FLAGS = ("--task cartpole_balance --action-repeat 8 --size 32 --frames 20000 --batch-size 32 "
                    "--hidden-dim 128 --conv-impl patches")
+CPU_SIZED_ADVICE = f"A CPU-sized run that finishes in minutes: {CPU_SIZED_FLAGS} (README: 'How long things take')"
 
 
 def extends(saved: TrainConfig, cfg: TrainConfig) -> bool:
@@ -206,7 +207,7 @@ def first_update_note(elapsed: float, iterations_left: int, total_frames: int, a
             f"{iterations_left} left takes as long, at least {when} more to {total_frames} frames "
             f"(the projection follows when it ends)")
     if not accelerator and bound > CPU_HOURS_WARNING * 3600:
-        note += (f". A CPU-sized run that finishes in minutes: {CPU_SIZED_FLAGS} (README: 'How long things take')")
+        note += f". {CPU_SIZED_ADVICE}"
     return note
 
 
@@ -338,8 +339,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     noted = []  # the lower bound said while the first iteration of updates runs
 
     def slow_first(t0: float, at: int) -> None:
-        """While the first iteration of updates runs past FIRST_UPDATE_NOTE_SECONDS (a CPU: one
-        update of a default run takes minutes), a lower bound on the time left, said once."""
+        """While the first iteration of updates runs past FIRST_UPDATE_NOTE_SECONDS (a slow CPU or
+        large sizes), a lower bound on the time left, said once."""
         elapsed = time.perf_counter() - t0
         if noted or elapsed < FIRST_UPDATE_NOTE_SECONDS:
             return
@@ -387,8 +388,7 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                         f"projected {remaining / 60:.1f} more minutes to "
                         f"{schedule.frames(schedule.total_iterations)} frames")
                     if not accelerator and remaining > CPU_HOURS_WARNING * 3600 and not noted:
-                        say(f"note: that is {remaining / 3600:.0f} hours on this CPU. A CPU-sized run that finishes "
-                            f"in minutes: {CPU_SIZED_FLAGS} (README: 'How long things take')")
+                        say(f"note: that is {remaining / 3600:.0f} hours on this CPU. {CPU_SIZED_ADVICE}")
                     projected = True
 
             new_rows = []

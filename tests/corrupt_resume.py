@@ -6,8 +6,9 @@ A tiny cartpole run (the SAC base: the smallest real program) is trained to its 
 extended 800 -> 1600 frames, which needs more evaluation cohorts (episodes of 125 agent steps,
 an evaluation every 25 iterations). For each run and each kind of damage, a copy has its newest
 checkpoint damaged and is resumed to its end. The extension's own record says whether the rows so
-far stayed, where it evaluated and what its config and newest checkpoint say. Everything `runner.train` says goes to stderr, a
-"== CASE" line before each case; one JSON line per case on stdout: the frame it resumed from,
+far stayed, where it evaluated and what its config and newest checkpoint say. Everything
+`runner.train` says goes to stderr, a "== CASE" line before each case; one JSON line per case on
+stdout: the frame it resumed from,
 whether its rows equal the undamaged run's, and its exit. Then every checkpoint of one copy is
 damaged and the CLI is asked to extend it (exit 2).
 """

@@ -35,9 +35,8 @@ def full_run(tmp_path_factory):
 
 def test_the_projection_comes_from_the_first_iteration_of_updates(full_run):
     """No time left is said during the random warm-up (its speed says nothing of the updates'); the
-    projection follows the first timed iteration with updates, and says so. (A CPU iteration of a
-    default run is one update and takes minutes: the note it says while running is tested with the
-    slow agent below.)"""
+    projection follows the first timed iteration with updates, and says so. (The note a first
+    iteration says while it runs long is tested with the second agent below.)"""
     notes = [m for m in SAID if m.startswith("note:")]
     warm = [i for i, m in enumerate(notes) if "warm-up done at frame 496" in m]   # iterations 0..30 of 16 frames: update 1 is in 31
     projected = [i for i, m in enumerate(notes) if "projected" in m]

@@ -44,13 +44,16 @@ def _per_seed(fn: Callable) -> Callable:
     return f
 
 
+def _plain(strides: tuple, padding) -> Callable:
+    """`conv(x, kernel)`: `lax.conv_general_dilated` in NHWC / HWIO."""
+    return lambda x, kernel: jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=DIMENSIONS)
+
+
 @functools.lru_cache(maxsize=None)
 def seedwise_conv(strides: tuple, padding: str) -> Callable:
     """`conv(x, kernel)`: `lax.conv_general_dilated` (NHWC, HWIO) whose forward and gradients stay
     plain convolutions per seed under `vmap` (see the module docstring)."""
-
-    def plain(x, kernel):
-        return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=DIMENSIONS)
+    plain = _plain(strides, padding)
 
     def cotangents(x, kernel, g):
         return jax.vjp(plain, x, kernel)[1](g)
@@ -64,25 +67,6 @@ def seedwise_conv(strides: tuple, padding: str) -> Callable:
     conv.defvjp(lambda x, kernel: (forward(x, kernel), (x, kernel)),
                 lambda res, g: backward(*res, g))
     return conv
-
-
-class SeedwiseConv(nn.Module):
-    """`nn.Conv(features, kernel_size, strides, padding, dtype)` with the same parameters
-    (`kernel` (kh, kw, in, out), `bias` (out,)) and the same function; only its batching differs."""
-    features: int
-    kernel_size: Sequence[int] = (3, 3)
-    strides: Sequence[int] = (1, 1)
-    padding: str = "VALID"
-    dtype: jnp.dtype = jnp.float32
-
-    @nn.compact
-    def __call__(self, x):
-        kh, kw = self.kernel_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (kh, kw, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        conv = seedwise_conv(tuple(self.strides), self.padding)
-        y = conv(x.astype(self.dtype), kernel.astype(self.dtype))
-        return y + bias.astype(self.dtype)
 
 
 def _pads(x_shape, kernel_shape, strides, padding):
@@ -102,9 +86,7 @@ def canonical_grad_conv(strides: tuple, padding) -> Callable:
     - kernel: the padded input with channels as batch and batch as features, against the output
       cotangent as a window (dilated by the stride) with batch as its in-features.
     """
-
-    def plain(x, kernel):
-        return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=DIMENSIONS)
+    plain = _plain(strides, padding)
 
     def backward(res, g):
         x, kernel = res
@@ -132,8 +114,9 @@ def canonical_grad_conv(strides: tuple, padding) -> Callable:
 
 class Conv(nn.Module):
     """`nn.Conv(features, kernel_size, strides, padding, dtype, kernel_init, bias_init)`: the same
-    parameters and function, its gradients in canonical layout (`canonical_grad_conv`). Named
-    like `nn.Conv`, so that unnamed instances get `nn.Conv`'s names (Conv_0, ...)."""
+    parameters (`kernel` (kh, kw, in, out), `bias` (out,)) and function, its gradients in canonical
+    layout (`canonical_grad_conv`). Named like `nn.Conv`, so that unnamed instances get `nn.Conv`'s
+    names (Conv_0, ...)."""
     features: int
     kernel_size: Sequence[int] = (3, 3)
     strides: Sequence[int] = (1, 1)
@@ -147,8 +130,18 @@ class Conv(nn.Module):
         kh, kw = self.kernel_size
         kernel = self.param("kernel", self.kernel_init, (kh, kw, x.shape[-1], self.features))
         bias = self.param("bias", self.bias_init, (self.features,))
-        conv = canonical_grad_conv(tuple(self.strides), self.padding)
-        return conv(x.astype(self.dtype), kernel.astype(self.dtype)) + bias.astype(self.dtype)
+        return self.conv()(x.astype(self.dtype), kernel.astype(self.dtype)) + bias.astype(self.dtype)
+
+    def conv(self) -> Callable:
+        return canonical_grad_conv(tuple(self.strides), self.padding)
+
+
+class SeedwiseConv(Conv):
+    """`nn.Conv(features, kernel_size, strides, padding, dtype)` with the same parameters and the
+    same function; only its batching differs (`seedwise_conv`)."""
+
+    def conv(self) -> Callable:
+        return seedwise_conv(tuple(self.strides), self.padding)
 
 
 def make_conv(impl: str, features: int, strides=(1, 1), padding: str = "VALID", dtype=jnp.float32,
