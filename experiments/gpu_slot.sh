@@ -9,7 +9,8 @@
 #   seeds    bench_seeds: ms per update of 1 and 5 seeds by seed loop and conv form, each profiled
 #   conv     bench_conv: the encoder's convs alone, by layer and form
 #   update   bench_update of this checkout: ms/update at B=512 bf16, SAC base and full CIBC
-#   train    a real walker_walk run (TRAIN_ARGS; default 1 seed x 20 envs, 40k frames, bf16),
+#   train    a real walker_walk run (TRAIN_ARGS; default 1 seed x 20 envs, 40k frames, bf16; TRAIN_TREE:
+#            the code of another tree, e.g. a git archive of an older commit),
 #            then run_summary's breakdown and the curve (partial if the slot ends first)
 #   before   bench_update of the checkout in .before (an older commit's cibc_jax), same card
 #   stages   bench_train: compile apart from steady state, the per-stage breakdown, a profile
@@ -62,8 +63,11 @@ step_train() {
   rm -rf "$run"
   # Copies the run's rows to RES after every chunk, so a slot that ends early keeps a partial record.
   ( while sleep 10; do cp "$run/config.json" "$run/metrics.jsonl" "$res/" 2>/dev/null; done ) & local copier=$!
-  timeout ${TRAIN_SECONDS:-330} python3 -m cibc_jax.train --task walker_walk --no-progress --out "$run" \
-    ${TRAIN_ARGS:---frames 40000 --num-envs 20 --bf16 --eval-every 10000} 2>&1 | quiet > "$res/train.log"
+  # TRAIN_TREE: run another commit's code (a `git archive` of it, unpacked in an ignored folder).
+  local tree; tree=$(cd "${TRAIN_TREE:-.}" && pwd); local run_abs=$PWD/$run
+  ( cd "$tree" && PYTHONPATH="${SITE:-/tmp/site}:$tree" timeout ${TRAIN_SECONDS:-330} python3 -m cibc_jax.train \
+      --task walker_walk --no-progress --out "$run_abs" \
+      ${TRAIN_ARGS:---frames 40000 --num-envs 20 --bf16 --eval-every 10000} ) 2>&1 | quiet > "$res/train.log"
   echo "train exit ${PIPESTATUS[0]}" >> "$res/train.log"
   kill $copier 2>/dev/null
   cp "$run/config.json" "$run/metrics.jsonl" "$res/" 2>/dev/null
