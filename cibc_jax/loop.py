@@ -21,7 +21,9 @@ each evaluation point) but runs alongside training: at an evaluation point the a
 is copied (its `policy_params` only) into a free *cohort* slot and that cohort's E envs per seed restart from keys
 fixed by the evaluation's index; they then act with the frozen copy, deterministically,
 until each has finished one episode, and the mean return lands in `Evals.results`. K
-cohorts exist so that evaluations whose episodes overlap in time each have envs.
+cohorts exist so that evaluations whose episodes overlap in time each have envs. The K cohorts
+act in one call (folded into the seed axis) and share one traced reset, so the program does not
+grow with K.
 `train=False` runs iterations that only advance the evaluation envs (to finish the final
 evaluation after the last training iteration).
 
@@ -156,12 +158,22 @@ def strongly_typed(tree):
                         tree)
 
 
+def _seed_keys(seed: int, n_seeds: int):
+    """The run's root key and each seed's four keys (S, 4, key): agent, envs, updates, evaluation."""
+    root = jax.random.PRNGKey(seed)
+    return root, jax.vmap(lambda k: jax.random.split(k, 4))(jax.random.split(root, n_seeds))
+
+
+def initial_agents(agent, env: envs.Env, n_seeds: int, seed: int):
+    """The agents a fresh carry starts from (what evaluation 0 runs), alone: cheaper to build than the carry."""
+    return seeds.init_seeds(agent, _seed_keys(seed, n_seeds)[1][:, 0], env.observation_shape, env.action_size)
+
+
 def fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
     """`init_carry`'s computation, untraced (what a caller jits, or keeps jitted: runner, programs.py)."""
     n_seeds, n_train, per_seed_envs = layout.seeds, layout.num_envs, layout.envs_per_seed
-    root = jax.random.PRNGKey(seed)
-    per_seed = jax.vmap(lambda k: jax.random.split(k, 4))(jax.random.split(root, n_seeds))   # (S, 4, key)
-    agents = seeds.init_seeds(agent, per_seed[:, 0], env.observation_shape, env.action_size)
+    root, per_seed = _seed_keys(seed, n_seeds)
+    agents = initial_agents(agent, env, n_seeds, seed)
     batched = envs.VmapAutoReset(env, n_seeds * per_seed_envs)
     env_keys = jax.vmap(lambda k: jax.random.split(k, per_seed_envs))(per_seed[:, 1]).reshape(
         (n_seeds * per_seed_envs,) + root.shape)
@@ -252,18 +264,21 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
 
     # ---- 1. act ----------------------------------------------------------------------------------
     def act(carry: Carry, keys: dict) -> list:
-        """[training actions (S, N, A), then each cohort's greedy actions (S, E, A)]."""
+        """[training actions (S, N, A), then every cohort's greedy actions, cohort by cohort (S, K E, A)]."""
         obs = by_seed(carry.env_state.obs)                               # (S, N + K E, H, W, C)
         policy = act_policy(policies(agent, carry.agents, n_seeds), obs[:, :n_train], keys["act"])
         uniform = jax.vmap(lambda kk: jax.random.uniform(kk, (n_train, env.action_size), minval=lo, maxval=hi))(
             keys["explore"])
         warm = carry.iteration * n_train < layout.init_steps
         actions = [jnp.where(warm, uniform, policy)]
-        unused = jax.random.split(jax.random.PRNGKey(0), n_seeds)  # greedy actions draw nothing
-        for j in range(n_cohorts):
-            cohort_obs = obs[:, n_train + j * n_eval: n_train + (j + 1) * n_eval]
-            cohort = jax.tree.map(lambda x: x[:, j], carry.evals.policy)
-            actions.append(act_greedy(cohort, cohort_obs, unused))
+        if n_cohorts:
+            # Every cohort's greedy actions in one call, cohorts folded into the seed axis (S K): one
+            # traced policy whatever K is (K unrolled calls cost ~5 s of CPU compile each).
+            cohort_obs = obs[:, n_train:].reshape((n_seeds * n_cohorts, n_eval) + obs.shape[2:])
+            cohorts = jax.tree.map(lambda x: x.reshape((n_seeds * n_cohorts,) + x.shape[2:]), carry.evals.policy)
+            unused = jax.random.split(jax.random.PRNGKey(0), n_seeds * n_cohorts)  # greedy actions draw nothing
+            greedy = act_greedy(cohorts, cohort_obs, unused)                 # (S K, E, A)
+            actions.append(greedy.reshape((n_seeds, n_cohorts * n_eval) + greedy.shape[2:]))
         return actions
 
     # ---- 2. step every env (training and evaluation envs in one batched call) ----------------------

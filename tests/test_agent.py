@@ -255,10 +255,10 @@ def test_update_many_equals_updates_one_by_one(batch, every):
     batches = jax.tree.map(lambda x: jnp.stack([x, x[::-1], x, x[::-1]]), batch)
     keys = jax.random.split(jax.random.PRNGKey(5), 4)
     many, metrics = jax.jit(cibc.update_many)(s0, batches, keys)
-    one = s0
+    one, update = s0, jax.jit(cibc.update)  # one jitted function: a jit per call would trace and lower 4 times
     tolerance = dict(rtol=1e-5, atol=1e-6) if every == 5 else dict(rtol=1e-2, atol=1e-3)
     for i in range(4):
-        one, m = jax.jit(cibc.update)(one, jax.tree.map(lambda x: x[i], batches), keys[i])
+        one, m = update(one, jax.tree.map(lambda x: x[i], batches), keys[i])
         chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], metrics), m, **tolerance)
     if every == 5:
         # The actor's own head (2,592 x 50 inputs here) has gradients near 1e-8 too: Adam's first step

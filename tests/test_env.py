@@ -206,7 +206,7 @@ def test_auto_reset_leaks_no_frames(short_env):
 def test_reset_groups_restart_only_their_own_envs(short_env):
     """Envs 0-1 (one group) and 2-3 (another): a forced restart in the second group leaves the
     first group's states bit for bit and resets only the env that restarts (the other env of its
-    group keeps its episode and its key); a group's reset is one cond of its own."""
+    group keeps its episode and its key); groups of one size share one traced reset."""
     batched = envs.VmapAutoReset(short_env, num_envs=4, groups=[[0, 1], [2, 3]])
     # Two compiled programs (MJX compiles slowly on CPU): the resets from given keys, and the
     # grouped step, for which no restart is an all-False one.
@@ -233,9 +233,25 @@ def test_reset_groups_restart_only_their_own_envs(short_env):
     chex.assert_trees_all_equal(at(grouped, 2), expected)
     assert not np.array_equal(np.asarray(grouped.info["rng"][2]), np.asarray(state.info["rng"][2]))
     assert np.asarray(grouped.info["step"]).tolist() == [2, 2, 0, 2]
-    # One cond per group: the grouped step has one more than the one-group wrapper's (traced only).
-    alone = envs.VmapAutoReset(short_env, num_envs=4)
-    grouped_conds = str(step.trace(state, actions, restart).jaxpr).count("cond[")
-    assert grouped_conds == str(jax.make_jaxpr(alone.step)(state, actions, restart)).count("cond[") + 1
+    # Groups of one size share one traced reset in a loop (the evaluation cohorts: one copy of the
+    # reset in the program however many there are); a group of another size has one of its own
+    # (traced only: resets counted as they are traced).
+    class CountingResets:
+        def __init__(self, env):
+            self.env, self.traced = env, 0
+
+        def __getattr__(self, name):
+            return getattr(self.env, name)
+
+        def reset(self, key):
+            self.traced += 1
+            return self.env.reset(key)
+
+    def resets_traced(groups):
+        counting = CountingResets(short_env)
+        jax.make_jaxpr(envs.VmapAutoReset(counting, num_envs=4, groups=groups).step)(state, actions, restart)
+        return counting.traced
+    assert resets_traced(None) == resets_traced([[0, 1], [2, 3]]) == 1
+    assert resets_traced([[0, 1], [2], [3]]) == 2
     with pytest.raises(ValueError, match="disjoint"):
         envs.VmapAutoReset(short_env, num_envs=4, groups=[[0, 1], [1, 2, 3]])

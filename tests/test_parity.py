@@ -7,6 +7,7 @@ renderer. States come from dm_control rollouts with uniformly random actions.
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
 
@@ -238,17 +239,34 @@ def test_reward_parity(task):
     np.testing.assert_allclose(got, ref["reward"], atol=1e-4)
 
 
-@functools.lru_cache(maxsize=None)
+def model_fingerprint(sim) -> tuple[str, int]:
+    """What one control step is a function of: the compiled MuJoCo model (its saved bytes: every
+    array, the solver settings and names) and the number of physics steps per control step."""
+    buffer = np.zeros(mujoco.mj_sizeModel(sim.mj_model), np.uint8)
+    mujoco.mj_saveModel(sim.mj_model, None, buffer)
+    return hashlib.sha256(buffer.tobytes()).hexdigest(), sim.n_substeps
+
+
+_STEP_PROGRAMS: dict = {}
+
+
 def _control_step_program(env):
-    """One jitted program per env (the touch-down test reuses the dynamics test's: tracing and
-    compiling quadruped's step costs ~50 s, and a second trace lowers with other private function
-    names, so the persistent cache misses it)."""
-    @jax.jit
-    @jax.vmap
-    def step(qpos, qvel, act, action):
-        data = env.data_from_state(qpos, qvel, act=act)
-        return env.sim.control_step(data, action).qpos
-    return step
+    """One jitted program per physics model: tasks of one model (walker's three, cartpole's four,
+    hopper's two) share it, as does the touch-down test. Tracing and compiling a step costs 10-50 s,
+    and a second trace lowers with other private function names, so the persistent cache misses it.
+    The step reads only the physics (`env.sim`): the model and the substeps decide the program."""
+    key = model_fingerprint(env.sim)
+    if key not in _STEP_PROGRAMS:
+        sim = env.sim
+
+        @jax.jit
+        @jax.vmap
+        def step(qpos, qvel, act, action):
+            data = sim.make_data(qpos, qvel)
+            data = data.replace(act=jnp.asarray(act, data.act.dtype).reshape(data.act.shape))
+            return sim.control_step(data, action).qpos
+        _STEP_PROGRAMS[key] = step
+    return _STEP_PROGRAMS[key]
 
 
 def one_step_from_states(env, ref, chunk: int = 8):

@@ -155,8 +155,7 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
 
     eval_rows = [r for r in result.rows if r["kind"] == "eval"]
     # Evaluation 0 ran the initial agents; the last K evaluations' frozen policies are in their slots.
-    initial = loop.policies(agent, loop.init_carry(agent, env, layout, TINY.replay_capacity, TINY.seed).agents,
-                            TINY.seeds)
+    initial = loop.policies(agent, jax.jit(lambda: loop.initial_agents(agent, env, TINY.seeds, TINY.seed))(), TINY.seeds)
     assert layout.cohorts == 2
     for index in (0, 1, 2):
         frozen = initial if index == 0 else jax.tree.map(lambda x: x[:, index % layout.cohorts], carry.evals.policy)

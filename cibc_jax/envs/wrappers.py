@@ -19,7 +19,8 @@ class VmapAutoReset:
 
     Resets run per *reset group* (`groups`: disjoint index sets over the env axis, default one
     group of all envs): a group's `env.reset` runs under its own `lax.cond` on "one of its envs
-    ended", over that group's envs only. Envs whose episodes end in phase belong in one group
+    ended", over that group's envs only (groups of one size share one traced reset in a loop).
+    Envs whose episodes end in phase belong in one group
     (the training envs of a DMC task: no early terminations, fixed episode length); an
     evaluation cohort that starts mid-episode is a group of its own, so its ends do not re-run
     the training envs' reset (cheetah's reset alone is 200 physics steps). Each env's key
@@ -88,6 +89,16 @@ class VmapAutoReset:
             merged = jax.tree.map(lambda new, old: pick(mask, new, old), fresh, part)
             return merged if whole else jax.tree.map(lambda full, sub: full.at[idx].set(sub), s, merged)
 
-        for idx in self.groups:
-            stepped = jax.lax.cond(jnp.any(renew[idx]), lambda s, idx=idx: reset_group(s, idx), lambda s: s, stepped)
+        def maybe_reset(s: State, idx) -> State:
+            return jax.lax.cond(jnp.any(renew[idx]), lambda s: reset_group(s, idx), lambda s: s, s)
+
+        for size in sorted({len(idx) for idx in self.groups}):
+            same = [idx for idx in self.groups if len(idx) == size]
+            if len(same) == 1:
+                stepped = maybe_reset(stepped, same[0])
+            else:
+                # Groups of one size (the evaluation cohorts) share one traced reset, a loop over
+                # their index sets: one copy of `env.reset` in the program, however many groups.
+                stepped, _ = jax.lax.scan(lambda s, idx: (maybe_reset(s, idx), None), stepped,
+                                          jnp.asarray(np.stack(same)))
         return self._annotate(stepped, terminal_obs, terminal_return)
