@@ -66,7 +66,9 @@ def cycle_setup(agent_module, variant: str, dtype: str, hidden_dim: int, obs_sha
         base = agent_module.SAC(SACConfig(hidden_dim=hidden_dim, compute_dtype=dtype))
         agent = base if variant == "baseline" else agent_module.CIBC(base, CIBCConfig(**VARIANTS[variant]))
         cycle = CIBCConfig().transfer_every
-        many, state = agent.update_many, agent.init(key, obs_shape, action_size)
+        # One compiled init (eagerly its ~90 operations each compile on their own).
+        init = jax.jit(agent.init, static_argnums=(1, 2))
+        many, state = agent.update_many, init(key, tuple(obs_shape), int(action_size))
     else:
         config = agent_module.AgentConfig(hidden_dim=hidden_dim, compute_dtype=dtype,
                                           **({"style": False, "content": False} if variant == "baseline"

@@ -388,9 +388,9 @@ def test_temperature_rises_below_the_target_entropy_and_falls_above(state):
 
 @pytest.mark.slow
 def test_update_under_key_reuse_checking(state, batch):
-    with jax.debug_key_reuse(True):
-        s, _ = CIBC.update(state, batch, jax.random.key(0))
-        CIBC.act(CIBC.policy_params(s), batch["obs"], jax.random.key(1))
+    with jax.debug_key_reuse(True):  # checked as the programs are traced
+        s, _ = jax.jit(CIBC.update)(state, batch, jax.random.key(0))
+        jax.jit(CIBC.act)(CIBC.policy_params(s), batch["obs"], jax.random.key(1))
 
 
 @pytest.mark.slow

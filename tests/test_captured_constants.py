@@ -67,7 +67,8 @@ def test_bench_train_stages_capture_under_a_few_mb(tiny_program):
 def test_bench_env_and_bench_seeds_capture_under_a_few_mb(tiny_program):
     cfg, env, agent, layout, carry = tiny_program
     bench_env = _load("bench_env")
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    # Shapes are all a trace needs: computing these inputs eagerly compiled ~1,100 small programs (~60 s).
+    states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 2))
     for mode in ("physics", "render"):
         rollout = bench_env.rollout_function(env, mode, 2, 3)
         assert timing.captured_constant_bytes(rollout, states, jax.random.PRNGKey(1)) < LIMIT, mode
@@ -75,8 +76,9 @@ def test_bench_env_and_bench_seeds_capture_under_a_few_mb(tiny_program):
     from cibc_jax import seeds
     from test_agent import make_batch, make_cibc
     cibc = make_cibc()
-    states = seeds.init_seeds(cibc, jax.random.split(jax.random.PRNGKey(2), 2), (32, 32, 9), 2)
-    batches = jax.tree.map(lambda x: jnp.stack([x, x]), make_batch())
+    states = jax.eval_shape(lambda keys: seeds.init_seeds(cibc, keys, (32, 32, 9), 2),
+                            jax.random.split(jax.random.PRNGKey(2), 2))
+    batches = jax.eval_shape(lambda: jax.tree.map(lambda x: jnp.stack([x, x]), make_batch()))
     run = bench_seeds.update_cycle("map", cibc, 2, 3)
     assert timing.captured_constant_bytes(run, states, batches, jax.random.PRNGKey(3)) < 2**20
 
@@ -88,6 +90,6 @@ def test_bench_update_captures_nothing_big():
     obs_shape = (32, 32, 9)
     for variant in ("baseline", "full"):
         run, state, cycle = bench_update.cycle_setup(agent_module, variant, "float32", 32, obs_shape, 2)
-        batches = bench_update.random_batches(jax.random.PRNGKey(0), cycle, 16, obs_shape, 2)
+        batches = jax.eval_shape(lambda: bench_update.random_batches(jax.random.PRNGKey(0), cycle, 16, obs_shape, 2))
         keys = jax.random.split(jax.random.PRNGKey(1), cycle)
         assert timing.captured_constant_bytes(run, state, batches, keys) < 2**20, variant

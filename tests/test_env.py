@@ -73,17 +73,22 @@ def test_same_key_same_observation(jit_reset, jit_step, env):
     assert not np.array_equal(np.asarray(a.data.qpos), np.asarray(c.data.qpos))
     action = jnp.array([0.3])
     chex.assert_trees_all_equal(jit_step(a, action).obs, jit_step(b, action).obs)
+    # reset's physics is initial_physics' draw (the reset-distribution parity test samples that).
+    data, task_state, key = jax.jit(env.initial_physics)(jax.random.PRNGKey(3))
+    chex.assert_trees_all_equal((data.qpos, data.qvel, task_state, key), (a.data.qpos, a.data.qvel, a.info["task"], a.info["rng"]))
 
 
 @pytest.mark.slow
 def test_vmap_reset_and_step(env):
-    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    # Two envs: the reset program is then the one test_auto_reset_leaks_no_frames compiles for its
+    # fresh resets (the reset does not depend on the episode length), a persistent-cache hit there.
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
     states = jax.jit(jax.vmap(env.reset))(keys)
-    chex.assert_shape(states.obs, (3, H, W, 9))
-    stepped = jax.jit(jax.vmap(env.step))(states, jnp.zeros((3, 1)))
-    chex.assert_shape([stepped.obs, stepped.reward], [(3, H, W, 9), (3,)])
+    chex.assert_shape(states.obs, (2, H, W, 9))
+    stepped = jax.jit(jax.vmap(env.step))(states, jnp.zeros((2, 1)))
+    chex.assert_shape([stepped.obs, stepped.reward], [(2, H, W, 9), (2,)])
     # Independent initial states per key.
-    assert len({tuple(np.asarray(q).round(6)) for q in states.data.qpos}) == 3
+    assert len({tuple(np.asarray(q).round(6)) for q in states.data.qpos}) == 2
 
 
 @pytest.mark.slow
@@ -207,13 +212,27 @@ def test_reset_groups_restart_only_their_own_envs(short_env):
     """Envs 0-1 (one group) and 2-3 (another): a forced restart in the second group leaves the
     first group's states bit for bit and resets only the env that restarts (the other env of its
     group keeps its episode and its key); groups of one size share one traced reset."""
-    batched = envs.VmapAutoReset(short_env, num_envs=4, groups=[[0, 1], [2, 3]])
+    class CountingResets:  # the env, counting its resets as they are traced
+        def __init__(self, env):
+            self.env, self.traced = env, 0
+
+        def __getattr__(self, name):
+            return getattr(self.env, name)
+
+        def reset(self, key):
+            self.traced += 1
+            return self.env.reset(key)
+
+    counting = CountingResets(short_env)
+    batched = envs.VmapAutoReset(counting, num_envs=4, groups=[[0, 1], [2, 3]])
     # Two compiled programs (MJX compiles slowly on CPU): the resets from given keys, and the
     # grouped step, for which no restart is an all-False one.
     reset, step = jax.jit(batched.reset_from_keys), jax.jit(batched.step)
     state = reset(jax.random.split(jax.random.PRNGKey(3), 4))
+    resets_in_reset = counting.traced
     actions, nobody = jnp.full((4, 1), 0.5), jnp.zeros((4,), bool)
     state = step(state, actions, nobody)
+    resets_in_step = counting.traced - resets_in_reset
     assert np.asarray(state.info["step"]).tolist() == [1, 1, 1, 1]
     restart = jnp.array([False, False, True, False])
     grouped, stepped_only = step(state, actions, restart), step(state, actions, nobody)
@@ -235,23 +254,10 @@ def test_reset_groups_restart_only_their_own_envs(short_env):
     assert np.asarray(grouped.info["step"]).tolist() == [2, 2, 0, 2]
     # Groups of one size share one traced reset in a loop (the evaluation cohorts: one copy of the
     # reset in the program however many there are); a group of another size has one of its own
-    # (traced only: resets counted as they are traced).
-    class CountingResets:
-        def __init__(self, env):
-            self.env, self.traced = env, 0
-
-        def __getattr__(self, name):
-            return getattr(self.env, name)
-
-        def reset(self, key):
-            self.traced += 1
-            return self.env.reset(key)
-
-    def resets_traced(groups):
-        counting = CountingResets(short_env)
-        jax.make_jaxpr(envs.VmapAutoReset(counting, num_envs=4, groups=groups).step)(state, actions, restart)
-        return counting.traced
-    assert resets_traced(None) == resets_traced([[0, 1], [2, 3]]) == 1
-    assert resets_traced([[0, 1], [2], [3]]) == 2
+    # (traced only).
+    assert resets_in_step == 1
+    counting = CountingResets(short_env)
+    jax.make_jaxpr(envs.VmapAutoReset(counting, num_envs=4, groups=[[0, 1], [2], [3]]).step)(state, actions, restart)
+    assert counting.traced == 2
     with pytest.raises(ValueError, match="disjoint"):
         envs.VmapAutoReset(short_env, num_envs=4, groups=[[0, 1], [1, 2, 3]])

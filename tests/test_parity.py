@@ -7,7 +7,6 @@ renderer. States come from dm_control rollouts with uniformly random actions.
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import os
 
@@ -239,34 +238,30 @@ def test_reward_parity(task):
     np.testing.assert_allclose(got, ref["reward"], atol=1e-4)
 
 
-def model_fingerprint(sim) -> tuple[str, int]:
-    """What one control step is a function of: the compiled MuJoCo model (its saved bytes: every
-    array, the solver settings and names) and the number of physics steps per control step."""
-    buffer = np.zeros(mujoco.mj_sizeModel(sim.mj_model), np.uint8)
-    mujoco.mj_saveModel(sim.mj_model, None, buffer)
-    return hashlib.sha256(buffer.tobytes()).hexdigest(), sim.n_substeps
-
-
 _STEP_PROGRAMS: dict = {}
 
 
 def _control_step_program(env):
-    """One jitted program per physics model: tasks of one model (walker's three, cartpole's four,
-    hopper's two) share it, as does the touch-down test. Tracing and compiling a step costs 10-50 s,
-    and a second trace lowers with other private function names, so the persistent cache misses it.
-    The step reads only the physics (`env.sim`): the model and the substeps decide the program."""
-    key = model_fingerprint(env.sim)
-    if key not in _STEP_PROGRAMS:
-        sim = env.sim
-
+    """`step(qpos, qvel, act, action) -> qpos`, vmapped, from one jitted program per number of
+    substeps that takes the MJX model as an argument: tasks whose models differ only in values
+    (walker's three, cartpole's four, hopper's two; quadruped's walk and run and reacher's easy and
+    hard differ in a plane's or a contact-free target's size) share a compiled program, as does the
+    touch-down test; jit retraces for a model of another structure. Tracing and compiling a step
+    costs 10-50 s, and a second trace lowers with other private function names, so the persistent
+    cache misses it."""
+    sim = env.sim
+    if sim.n_substeps not in _STEP_PROGRAMS:
         @jax.jit
-        @jax.vmap
-        def step(qpos, qvel, act, action):
-            data = sim.make_data(qpos, qvel)
-            data = data.replace(act=jnp.asarray(act, data.act.dtype).reshape(data.act.shape))
-            return sim.control_step(data, action).qpos
-        _STEP_PROGRAMS[key] = step
-    return _STEP_PROGRAMS[key]
+        def step(model, qpos, qvel, act, action):
+            physics = sim.with_model(model)
+
+            def one(q, v, a, u):
+                data = physics.make_data(q, v)
+                data = data.replace(act=jnp.asarray(a, data.act.dtype).reshape(data.act.shape))
+                return physics.control_step(data, u).qpos
+            return jax.vmap(one)(qpos, qvel, act, action)
+        _STEP_PROGRAMS[sim.n_substeps] = step
+    return functools.partial(_STEP_PROGRAMS[sim.n_substeps], sim.model)
 
 
 def one_step_from_states(env, ref, chunk: int = 8):
@@ -331,9 +326,9 @@ def test_reset_distribution_parity(task):
     env, ref = ours(task), dm_resets(task)
 
     @jax.jit
-    def initial(keys):
-        states = jax.vmap(env.reset)(keys)
-        return states.data.qpos, states.info["task"]
+    def initial(keys):  # reset's physics without its first frame (Env.initial_physics)
+        data, task_state, _ = jax.vmap(env.initial_physics)(keys)
+        return data.qpos, task_state
 
     qpos, task_state = initial(jax.random.split(jax.random.PRNGKey(42), N_RESETS))
     qpos = np.asarray(qpos, np.float64)

@@ -86,13 +86,20 @@ class Env:
     # ------------------------------------------------------------------ pure API
     def reset(self, key: jax.Array) -> State:
         """A new episode from dm_control's initial-state distribution."""
+        return self._first_state(*self.initial_physics(key))
+
+    def initial_physics(self, key: jax.Array) -> tuple[mjx.Data, dict, jax.Array]:
+        """`reset`'s draw without its first frame: (physics data, task state, the episode's key).
+        The physics of `reset(key).data` and `reset(key).info["task"]` are these (the first frame
+        only writes task state into derived quantities); the reset-distribution parity test
+        samples this, which skips tracing and compiling the render."""
         key, k_init = jax.random.split(key)
         qpos, qvel, task_state, settle = self._task.initialize(k_init)
         task_state = {**self._task.default_task_state(), **task_state}
         data = self.sim.make_data(qpos, qvel)
         if settle:
             data = self.sim.sync(self.sim.physics_steps(data, settle)).replace(time=jnp.zeros(()))
-        return self._first_state(data, task_state, key)
+        return data, task_state, key
 
     def reset_to(self, qpos: jax.Array, qvel: jax.Array, *, key: jax.Array | None = None,
                  **task_state: jax.Array) -> State:

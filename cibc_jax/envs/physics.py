@@ -7,6 +7,7 @@ model edits dm_control's own tasks make in `initialize_episode`.
 """
 from __future__ import annotations
 
+import copy
 import importlib
 from typing import Callable
 
@@ -92,6 +93,15 @@ class Simulator:
         if i < 0:
             raise KeyError(f"no {obj.name[6:].lower()} named {name!r} in the model")
         return int(i)
+
+    def with_model(self, model: mjx.Model) -> "Simulator":
+        """This simulator stepping `model` instead (e.g. a traced argument): one compiled program
+        then serves every model of the same structure, whatever its values (domain randomisation;
+        tests/test_parity.py's one-step program). The physics methods read only `model` and the
+        substeps."""
+        other = copy.copy(self)
+        other.model = model
+        return other
 
     # ------------------------------------------------------------------ physics
     def make_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
