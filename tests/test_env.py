@@ -75,7 +75,8 @@ def test_same_key_same_observation(jit_reset, jit_step, env):
     chex.assert_trees_all_equal(jit_step(a, action).obs, jit_step(b, action).obs)
     # reset's physics is initial_physics' draw (the reset-distribution parity test samples that).
     data, task_state, key = jax.jit(env.initial_physics)(jax.random.PRNGKey(3))
-    chex.assert_trees_all_equal((data.qpos, data.qvel, task_state, key), (a.data.qpos, a.data.qvel, a.info["task"], a.info["rng"]))
+    chex.assert_trees_all_equal((data.qpos, data.qvel, task_state, key),
+                                (a.data.qpos, a.data.qvel, a.info["task"], a.info["rng"]))
 
 
 @pytest.mark.slow

@@ -247,8 +247,9 @@ def _control_step_program(env):
     (walker's three, cartpole's four, hopper's two; quadruped's walk and run and reacher's easy and
     hard differ in a plane's or a contact-free target's size) share a compiled program, as does the
     touch-down test; jit retraces for a model of another structure. Tracing and compiling a step
-    costs 10-50 s, and a second trace lowers with other private function names, so the persistent
-    cache misses it."""
+    costs 10-50 s; a second trace pays its tracing and lowering again (quadruped: ~19 s) even where
+    the persistent cache then holds the compiled program, and it may miss that cache (MJX's private
+    functions can be named differently in a second lowering)."""
     sim = env.sim
     if sim.n_substeps not in _STEP_PROGRAMS:
         @jax.jit
