@@ -194,7 +194,7 @@ def cache_key_follows_hash_seed(version: str | None = None) -> bool:
 
 
 def main(argv=None) -> int:
-    from cibc_jax import runner, stopping
+    from cibc_jax import extend, runner, stopping
 
     parser = build_parser()
     args = vars(parser.parse_args(argv))
@@ -215,7 +215,7 @@ def main(argv=None) -> int:
             saved = rd.RunDir(out).read_config()
             cfg = config_from_flags(args, base=saved)
             diff = differences(saved, cfg)
-            if diff and not runner.extends(saved, cfg):
+            if diff and not extend.extends(saved, cfg):
                 raise ConfigError(f"--resume keeps the run's config ({out}/{rd.CONFIG}); these flags change it: "
                                   + "; ".join(diff) + " (only a larger --frames extends a run)")
             if not diff and runner.is_complete(cfg, out):

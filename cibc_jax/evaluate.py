@@ -39,7 +39,7 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
     import jax.numpy as jnp
     import numpy as np
 
-    from cibc_jax import artefacts, envs, seeds
+    from cibc_jax import artefacts, envs, loop, seeds
     from cibc_jax import run_dir as rd
     from cibc_jax.agent import make_agent
     from cibc_jax.config import ConfigError
@@ -69,41 +69,15 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
     agents, iteration = run.restore(template, cfg, warn=say, part="agents", iteration=iteration,
                                     quarantine=False)
     at_frames = schedule.frames(iteration)
-    axes = agent.shared_axes(agents)
     n = int(episodes or cfg.eval_episodes)
-    render_env = env if not video_size else envs.make(cfg.task, **{**cfg.env_kwargs(), "height": video_size,
-                                                                    "width": video_size})
 
-    def picture(state):
-        """The first episode's frame for the video (nothing is rendered without --video)."""
-        return render_env.render(jax.tree.map(lambda x: x[0], state.data)) if video else None
-
-    @jax.jit
-    def rollout(policy, key):
-        """n deterministic episodes: (returns (n,), with --video the first episode's frames (T + 1, H, W, 3))."""
-        start = jax.vmap(env.reset)(jax.random.split(key, n))
-
-        def body(carry, _):
-            state, total, ended = carry
-            action = agent.act(policy, state.obs, jax.random.PRNGKey(0), deterministic=True)
-            state = jax.vmap(env.step)(state, action)
-            total = total + jnp.where(ended, 0.0, state.reward)
-            ended = ended | state.done | state.truncated
-            return (state, total, ended), picture(state)
-
-        (_, total, _), frames_ = jax.lax.scan(body, (start, jnp.zeros(n), jnp.zeros(n, bool)), None,
-                                              length=env.max_agent_steps)
-        return total, (jnp.concatenate([picture(start)[None], frames_]) if video else None)
-
+    rollout = episodes_program(cfg, agent, env, n)
     started = time.perf_counter()
-    returns, video_frames = [], None
-    for s in range(cfg.seeds):
-        state = seeds.seed_at(agents, axes, s)
-        total, pictures = rollout(agent.policy_params(jax.tree.map(jnp.asarray, state)),
-                                  jax.random.fold_in(jax.random.PRNGKey(seed), s))
-        returns.append([float(x) for x in np.asarray(total)])
-        if s == 0 and video:
-            video_frames = np.asarray(pictures)
+    reset_keys = jax.vmap(lambda s: jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), s), n))(
+        jnp.arange(cfg.seeds))
+    total, first_episode = rollout(loop.policies(agent, jax.tree.map(jnp.asarray, agents), cfg.seeds), reset_keys)
+    returns = [[float(x) for x in row] for row in np.asarray(total)]
+    video_frames = np.asarray(video_program(cfg, env, video_size)(first_episode)) if video else None
     record = {"run": os.path.abspath(run.path), "task": cfg.task, "frames": int(at_frames), "iteration": int(iteration),
               "episodes": n, "seed": int(seed), "returns": returns,
               "mean_per_seed": [float(np.mean(r)) for r in returns], "seconds": time.perf_counter() - started}
@@ -116,6 +90,66 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
         artefacts.video(gif, video_frames, env.control_timestep * env.action_repeat)
         record["written"].append(gif)
     return record
+
+
+def episodes_program(cfg, agent, env, n: int):
+    """The compiled `rollout(policies, reset_keys)`: n deterministic episodes per seed of every seed's
+    `policy_params` (stacked by seed, `loop.policies`) from reset keys (S, n), acting through the
+    run's seed loop as its training program's evaluation does. Returns (returns (S, n), seed 0's
+    first episode's physics states (T + 1, ...): what `video_program` renders).
+
+    One program with or without a video (the returns cannot depend on it), kept per process
+    (programs.py): every evaluation of the same settings and episode count shares it (`evaluate`
+    called again; the test that checks the in-loop evaluation with it).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from cibc_jax import programs, seeds
+
+    def build():
+        greedy = seeds.act_seeds(cfg.seed_loop, agent, deterministic=True)
+        step = jax.vmap(jax.vmap(env.step))
+
+        def first(state):
+            return jax.tree.map(lambda x: x[0, 0], state.data)
+
+        @jax.jit
+        def rollout(policies, reset_keys):
+            start = jax.vmap(jax.vmap(env.reset))(reset_keys)
+            unused = jax.random.split(jax.random.PRNGKey(0), reset_keys.shape[0])  # greedy actions draw nothing
+            shape = reset_keys.shape[:2]
+
+            def body(carry, _):
+                state, total, ended = carry
+                state = step(state, greedy(policies, state.obs, unused))
+                total = total + jnp.where(ended, 0.0, state.reward)
+                ended = ended | state.done | state.truncated
+                return (state, total, ended), first(state)
+
+            (_, total, _), physics = jax.lax.scan(body, (start, jnp.zeros(shape), jnp.zeros(shape, bool)), None,
+                                                  length=env.max_agent_steps)
+            return total, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first(start), physics)
+        return rollout
+
+    key = (agent, cfg.task, tuple(sorted(cfg.env_kwargs().items())), cfg.seed_loop, n)
+    return programs.cached("evaluate", key, build)
+
+
+def video_program(cfg, env, video_size: int | None = None):
+    """The compiled `frames(physics)`: the task camera's images (T + 1, H, W, 3) of physics states
+    (T + 1, ...), one frame at a time (`lax.map`: a whole episode's rays at once would not fit
+    a GPU at --video-size 256), at `video_size` pixels if given, else the run's."""
+    import jax
+
+    from cibc_jax import envs, programs
+
+    def build():
+        render_env = env if not video_size else envs.make(cfg.task, **{**cfg.env_kwargs(), "height": video_size,
+                                                                        "width": video_size})
+        return jax.jit(lambda physics: jax.lax.map(render_env.render, physics))
+
+    return programs.cached("video", (cfg.task, tuple(sorted(cfg.env_kwargs().items())), video_size), build)
 
 
 def main(argv=None) -> int:

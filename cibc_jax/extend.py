@@ -11,10 +11,26 @@ its index, so those states never reach a result).
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 
 from cibc_jax import loop
+from cibc_jax.config import ConfigError, TrainConfig
+from cibc_jax.schedule import make_schedule
+
+
+def extends(saved: TrainConfig, cfg: TrainConfig) -> bool:
+    """`cfg` is `saved` with more frames and nothing else changed (`--resume RUN --frames N`)."""
+    return cfg.frames > saved.frames and dataclasses.replace(saved, frames=cfg.frames) == cfg
+
+
+def check_extension(saved: TrainConfig, cfg: TrainConfig) -> None:
+    """The longer run must keep the shorter one's evaluation grid; ConfigError saying why not otherwise."""
+    problem = make_schedule(saved).extension_problem(make_schedule(cfg))
+    if problem:
+        raise ConfigError(f"cannot extend the run to {cfg.frames} frames: {problem}")
 
 
 def carry_shapes(agent, env, layout: loop.Layout, replay_capacity: int, seed: int):

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cibc_jax import artefacts, envs, extend, loop, programs, replay, seeds, stopping
+from cibc_jax import artefacts, envs, extend, loop, programs, replay, seeds, stopping, timeleft
 from cibc_jax import tensorboard as tb
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import check_agent, make_agent
@@ -104,65 +104,8 @@ def check_finite(stats, checkpoint: str | None) -> None:
             raise TrainingError(f"NaN in {name} (seeds {bad.tolist()}){where}")
 
 
-def clock(seconds: float) -> str:
-    """A duration as H:MM:SS, with whole days in front past one ('14d 12:02:07'): a CPU run's time
-    left is weeks, and a plain clock wraps at 24 hours."""
-    days, rest = divmod(int(round(seconds)), 86400)
-    text = time.strftime("%H:%M:%S", time.gmtime(rest))
-    return f"{days}d {text}" if days else text
-
-
-class _Progress:
-    """The progress bar. Its time left is ours, from the speed of update iterations: tqdm's own
-    would average in the random warm-up, which runs far faster than the updates that follow."""
-
-    def __init__(self, total: int, initial: int, enabled: bool):
-        self.bar = None
-        if enabled:
-            from tqdm import tqdm
-            self.bar = tqdm(total=total, initial=initial, unit="frame", dynamic_ncols=True, file=sys.stderr,
-                            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
-
-    def update(self, frames: int, fps: float | None, last_eval: float | None, phase: str,
-               left_seconds: float | None = None):
-        if self.bar is None:
-            return
-        post = {"phase": phase}
-        if fps:
-            post["fps/seed"] = f"{fps:.3g}"
-        if last_eval is not None:
-            post["eval"] = f"{last_eval:.0f}"
-        post["left"] = "after warm-up" if phase == "warm-up" else (
-            clock(left_seconds) if left_seconds is not None else "timing")
-        self.bar.set_postfix(post)
-        self.bar.update(frames)
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
-
-
 def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
-
-
-# Where no accelerator is found and the projection exceeds this, the run names CPU-sized flags.
-CPU_HOURS_WARNING = 3
-CPU_SIZED_FLAGS = ("--task cartpole_balance --action-repeat 8 --size 32 --frames 20000 --batch-size 32 "
-                   "--hidden-dim 128 --conv-impl patches")
-CPU_SIZED_ADVICE = f"A CPU-sized run that finishes in minutes: {CPU_SIZED_FLAGS} (README: 'How long things take')"
-
-
-def extends(saved: TrainConfig, cfg: TrainConfig) -> bool:
-    """`cfg` is `saved` with more frames and nothing else changed (`--resume RUN --frames N`)."""
-    return cfg.frames > saved.frames and dataclasses.replace(saved, frames=cfg.frames) == cfg
-
-
-def check_extension(saved: TrainConfig, cfg: TrainConfig) -> None:
-    """The longer run must keep the shorter one's evaluation grid; ConfigError saying why not otherwise."""
-    problem = make_schedule(saved).extension_problem(make_schedule(cfg))
-    if problem:
-        raise ConfigError(f"cannot extend the run to {cfg.frames} frames: {problem}")
 
 
 def is_complete(cfg: TrainConfig, out: str) -> bool:
@@ -182,33 +125,16 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
         raise ConfigError("--resume and --overwrite exclude each other")
     if resume:
         saved = run.read_config()
-        if not extends(saved, cfg):
+        if not extend.extends(saved, cfg):
             run.check_config(cfg)
         else:
-            check_extension(saved, cfg)
+            extend.check_extension(saved, cfg)
     elif run.started() and not overwrite:
         raise rd.RunDirError(f"run directory {out} holds a run; pass --resume {out} or --overwrite")
     schedule = make_schedule(cfg)
     env = envs.make(cfg.task, **cfg.env_kwargs())
     check_replay_fits(cfg, env, used)
     return used, run, schedule, env
-
-
-# The first iteration of updates says a lower bound on the time left once it has run this long.
-FIRST_UPDATE_NOTE_SECONDS = 40.0
-
-
-def first_update_note(elapsed: float, iterations_left: int, total_frames: int, accelerator: bool) -> str:
-    """What is known `elapsed` seconds into the first iteration of updates, with `iterations_left`
-    iterations (that one included) to go: each takes at least as long, so the rest at least that many times."""
-    bound = elapsed * iterations_left
-    when = f"{bound / 3600:.1f} hours" if bound >= 3600 else f"{bound / 60:.0f} minutes"
-    note = (f"note: the first iteration of updates is still running after {elapsed:.0f} s; if each of the "
-            f"{iterations_left} left takes as long, at least {when} more to {total_frames} frames "
-            f"(the projection follows when it ends)")
-    if not accelerator and bound > CPU_HOURS_WARNING * 3600:
-        note += f". {CPU_SIZED_ADVICE}"
-    return note
 
 
 def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progress: bool = True,
@@ -262,6 +188,20 @@ def _layout(cfg: TrainConfig, schedule: Schedule, env: envs.Env) -> loop.Layout:
         batch_size=cfg.batch_size, seed_loop=cfg.seed_loop)
 
 
+def _program_key(cfg: TrainConfig, agent, layout: loop.Layout, used) -> tuple:
+    """What determines a run's programs: the agent, the task's env, the layout, the devices (programs.py)."""
+    return (agent, cfg.task, tuple(sorted(cfg.env_kwargs().items())), layout, tuple(d.id for d in used))
+
+
+def fresh_carry(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, used) -> loop.Carry:
+    """The run's first carry (`loop.init_carry`), from the program kept for this run (programs.py):
+    what a run starts from, and what a test compares evaluation 0 with, without compiling again."""
+    build = programs.cached("init_carry", _program_key(cfg, agent, layout, used) + (cfg.replay_capacity, cfg.seed),
+                            lambda: jax.jit(lambda: loop.strongly_typed(
+                                loop.fresh_carry(agent, env, layout, cfg.replay_capacity, cfg.seed))))
+    return build()
+
+
 def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
                              stop, events=None):
     for note in schedule.notes:
@@ -276,11 +216,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     saved = run.read_config() if resume and os.path.isfile(run.file(rd.CONFIG)) else cfg
     if saved != cfg and not run.started():
         run.write_config(cfg)  # nothing to continue from: the longer run starts afresh
-    # What determines the programs: the agent, the task's env, the layout, the devices (programs.py).
-    program_key = (agent, cfg.task, tuple(sorted(cfg.env_kwargs().items())), layout, tuple(d.id for d in used))
-    fresh = programs.cached("init_carry", program_key + (cfg.replay_capacity, cfg.seed), lambda: jax.jit(
-        lambda: loop.strongly_typed(loop.fresh_carry(agent, env, layout, cfg.replay_capacity, cfg.seed))))
-    carry = stopping.in_thread(fresh)
+    program_key = _program_key(cfg, agent, layout, used)
+    carry = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, layout, used))
     checkpoint = None
     if run.started() and resume:
         shorter = {}
@@ -290,7 +227,7 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                 was = TrainConfig.from_dict(saved_dict)
             except (ConfigError, TypeError, KeyError):
                 return None
-            if not extends(was, cfg) or make_schedule(was).extension_problem(schedule):
+            if not extend.extends(was, cfg) or make_schedule(was).extension_problem(schedule):
                 return None
             shorter["layout"] = _layout(was, make_schedule(was), env)
             return extend.carry_shapes(agent, env, shorter["layout"], cfg.replay_capacity, cfg.seed), was
@@ -342,12 +279,12 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
         """While the first iteration of updates runs past FIRST_UPDATE_NOTE_SECONDS (a slow CPU or
         large sizes), a lower bound on the time left, said once."""
         elapsed = time.perf_counter() - t0
-        if noted or elapsed < FIRST_UPDATE_NOTE_SECONDS:
+        if noted or elapsed < timeleft.FIRST_UPDATE_NOTE_SECONDS:
             return
         noted.append(elapsed)
-        say(first_update_note(elapsed, schedule.total_iterations - at, schedule.frames(schedule.total_iterations),
+        say(timeleft.first_update_note(elapsed, schedule.total_iterations - at, schedule.frames(schedule.total_iterations),
                               accelerator))
-    bar = _Progress(schedule.frames(schedule.total_iterations), schedule.frames(iteration), progress)
+    bar = timeleft.Bar(schedule.frames(schedule.total_iterations), schedule.frames(iteration), progress)
     end = schedule.total_iterations if stop_after_iterations is None else min(
         schedule.total_iterations, iteration + stop_after_iterations)
     try:
@@ -387,8 +324,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                         f"{n} iteration(s) with updates ({seconds:.0f} s); "
                         f"projected {remaining / 60:.1f} more minutes to "
                         f"{schedule.frames(schedule.total_iterations)} frames")
-                    if not accelerator and remaining > CPU_HOURS_WARNING * 3600 and not noted:
-                        say(f"note: that is {remaining / 3600:.0f} hours on this CPU. {CPU_SIZED_ADVICE}")
+                    if not accelerator and remaining > timeleft.CPU_HOURS_WARNING * 3600 and not noted:
+                        say(f"note: that is {remaining / 3600:.0f} hours on this CPU. {timeleft.CPU_SIZED_ADVICE}")
                     projected = True
 
             new_rows = []

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cibc_jax import envs, loop, runner, seeds
+from cibc_jax import envs, loop, runner, seeds, timeleft
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import BatchSpec, make_agent, protocol
 from tiny import TINY, as_logged, without_timings
@@ -90,10 +90,9 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
     out = str(tmp_path / "paused")
     first = runner.train(TINY, out, progress=False, stop_after_iterations=64, say=lambda _: None)
     assert not first.complete and first.frames == 1024 and first.checkpoint.endswith("iter_000000064")
-    template = jax.eval_shape(lambda: loop.init_carry(make_agent(TINY), envs.make(TINY.task, **TINY.env_kwargs()),
-                                                      runner._layout(TINY, runner.make_schedule(TINY),
-                                                                     envs.make(TINY.task, **TINY.env_kwargs())),
-                                                      TINY.replay_capacity, TINY.seed))
+    env = envs.make(TINY.task, **TINY.env_kwargs())
+    template = runner.fresh_carry(TINY, make_agent(TINY), env, runner._layout(TINY, runner.make_schedule(TINY), env),
+                                  seeds.resolve_devices("all", TINY.seeds))  # the run's kept program
     at_64, _ = rd.RunDir(out).restore(template, TINY)
     # A restored carry has the fresh one's types, weak types included, so the resumed run's program
     # is the fresh run's and hits the compilation cache (a weakly typed leaf once made it recompile).
@@ -131,36 +130,31 @@ def test_resume_after_a_kill_between_checkpoints_logs_nothing_twice(full_run, tm
 
 def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
     """The overlapped evaluation is the protocol's: E greedy episodes of the frozen policy, from
-    restarts keyed by the evaluation's index, rolled out here without the training loop."""
+    restarts keyed by the evaluation's index, rolled out here by `evaluate`'s program (no training
+    loop) from the keys `loop.start_evaluation` gives evaluation i: fold_in(eval_key, i), split E
+    ways, each split once more as the auto-reset splits an env's rng before its reset."""
+    from cibc_jax import evaluate
     out, result = full_run
     env = envs.make(TINY.task, **TINY.env_kwargs())
     agent = make_agent(TINY)
     layout = runner._layout(TINY, runner.make_schedule(TINY), env)
-    template = jax.eval_shape(lambda: loop.init_carry(agent, env, layout, TINY.replay_capacity, TINY.seed))
-    carry, _ = rd.RunDir(out).restore(template, TINY)
-    greedy = seeds.act_seeds("map", agent, deterministic=True)
+    fresh = runner.fresh_carry(TINY, agent, env, layout, seeds.resolve_devices("all", TINY.seeds))  # kept program
+    carry, _ = rd.RunDir(out).restore(fresh, TINY)
+    rollout = evaluate.episodes_program(TINY, agent, env, TINY.eval_episodes)
 
-    @jax.jit
-    def episodes(policy, eval_key, index):
-        rng = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, index), TINY.eval_episodes))(eval_key)
-        reset_keys = jax.vmap(jax.vmap(lambda r: jax.random.split(r)[1]))(rng)          # (S, E, key)
-        state = jax.vmap(jax.vmap(env.reset))(reset_keys)
-
-        def step(state, _):
-            action = greedy(policy, state.obs, jnp.zeros((TINY.seeds, 2), jnp.uint32))
-            return jax.vmap(jax.vmap(env.step))(state, action), None
-
-        state, _ = jax.lax.scan(step, state, length=env.max_agent_steps)
-        return state.metrics["episode_return"].mean(1)
+    def episodes(policy, index):
+        """(S,) mean returns of evaluation `index` of every seed's `policy` (seeds on the leading axis)."""
+        rng = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, index), TINY.eval_episodes))(carry.eval_key)
+        returns, _ = rollout(policy, jax.vmap(jax.vmap(lambda r: jax.random.split(r)[1]))(rng))
+        return returns.mean(1)
 
     eval_rows = [r for r in result.rows if r["kind"] == "eval"]
-    # Evaluation 0 ran the initial agents; the last K evaluations' frozen policies are in their slots.
-    initial = loop.policies(agent, jax.jit(lambda: loop.initial_agents(agent, env, TINY.seeds, TINY.seed))(), TINY.seeds)
+    # Evaluation 0 ran the fresh carry's agents; the last K evaluations' frozen policies are in their slots.
+    initial = loop.policies(agent, fresh.agents, TINY.seeds)
     assert layout.cohorts == 2
     for index in (0, 1, 2):
         frozen = initial if index == 0 else jax.tree.map(lambda x: x[:, index % layout.cohorts], carry.evals.policy)
-        expected = episodes(frozen, carry.eval_key, index)
-        np.testing.assert_allclose(eval_rows[index]["eval_return"], expected, rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(eval_rows[index]["eval_return"], episodes(frozen, index), rtol=1e-4, atol=1e-3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,7 +193,7 @@ def test_a_second_agent_plugs_into_the_loop_with_one_update_every_other_iteratio
     cfg = dataclasses.replace(TINY, seeds=1, num_envs=1, frames=256, eval_every=256, ckpt_every=256, eval_episodes=1,
                               init_steps=8, updates_per_step=0.5)
     out = str(tmp_path / "random")
-    monkeypatch.setattr(runner, "FIRST_UPDATE_NOTE_SECONDS", 0.1)
+    monkeypatch.setattr(timeleft, "FIRST_UPDATE_NOTE_SECONDS", 0.1)
     wait = runner.stopping.wait
 
     def slow_wait(tree, on_poll=None):
@@ -222,10 +216,9 @@ def test_a_second_agent_plugs_into_the_loop_with_one_update_every_other_iteratio
     assert 0 < train_row["mean_reward"][0] <= 8  # cartpole rewards, 8 control steps per agent step
     # 32 iterations of 8 frames; updates from iteration 7 on (8 agent steps in the buffer), on the odd
     # iterations 7, 9, ..., 31: 13 updates, counted by the agent itself and by the row.
-    template = jax.eval_shape(lambda: loop.init_carry(RandomAgent(), envs.make(cfg.task, **cfg.env_kwargs()),
-                                                      runner._layout(cfg, runner.make_schedule(cfg),
-                                                                     envs.make(cfg.task, **cfg.env_kwargs())),
-                                                      cfg.replay_capacity, cfg.seed))
+    env = envs.make(cfg.task, **cfg.env_kwargs())
+    template = runner.fresh_carry(cfg, RandomAgent(), env, runner._layout(cfg, runner.make_schedule(cfg), env),
+                                  seeds.resolve_devices("all", cfg.seeds))
     final, _ = rd.RunDir(out).restore(template, cfg)
     assert int(final.agents["updates"][0]) == 13 and train_row["updates"] == 13
     with pytest.raises(TypeError, match="lacks"):

@@ -1,5 +1,5 @@
 """stopping.wait's poll hook, the note the first slow iteration of updates says through it, the bar's clock."""
-from cibc_jax import runner, stopping
+from cibc_jax import stopping, timeleft
 
 
 class _Pending:
@@ -23,16 +23,16 @@ def test_wait_calls_its_hook_at_each_poll_with_the_seconds_waited():
 
 def test_the_first_update_note_is_a_lower_bound_by_hand():
     # 45 s into the first of 249,001 iterations: at least 45 x 249,001 s = 3,112.5 hours.
-    note = runner.first_update_note(45.0, 249_001, 500_000, accelerator=False)
+    note = timeleft.first_update_note(45.0, 249_001, 500_000, accelerator=False)
     assert "still running after 45 s" in note and "at least 3112.5 hours more to 500000 frames" in note
-    assert runner.CPU_SIZED_FLAGS in note
+    assert timeleft.CPU_SIZED_FLAGS in note
     # Under CPU_HOURS_WARNING hours (or on an accelerator) no CPU-sized flags; minutes below an hour.
-    short = runner.first_update_note(40.0, 30, 960, accelerator=False)
-    assert "at least 20 minutes more to 960 frames" in short and runner.CPU_SIZED_FLAGS not in short
-    assert runner.CPU_SIZED_FLAGS not in runner.first_update_note(45.0, 249_001, 500_000, accelerator=True)
+    short = timeleft.first_update_note(40.0, 30, 960, accelerator=False)
+    assert "at least 20 minutes more to 960 frames" in short and timeleft.CPU_SIZED_FLAGS not in short
+    assert timeleft.CPU_SIZED_FLAGS not in timeleft.first_update_note(45.0, 249_001, 500_000, accelerator=True)
 
 
 def test_the_time_left_counts_days_instead_of_wrapping_at_24_hours():
-    assert runner.clock(59.6) == "00:01:00" and runner.clock(3 * 3600 + 62) == "03:01:02"
-    assert runner.clock(348 * 3600 + 125) == "14d 12:02:05"  # (a plain H:M:S clock said 12:02:05)
-    assert runner.clock(86400) == "1d 00:00:00"
+    assert timeleft.clock(59.6) == "00:01:00" and timeleft.clock(3 * 3600 + 62) == "03:01:02"
+    assert timeleft.clock(348 * 3600 + 125) == "14d 12:02:05"  # (a plain H:M:S clock said 12:02:05)
+    assert timeleft.clock(86400) == "1d 00:00:00"
