@@ -81,8 +81,7 @@ def test_same_key_same_observation(jit_reset, jit_step, env):
 
 @pytest.mark.slow
 def test_vmap_reset_and_step(env):
-    # Two envs: the reset program is then the one test_auto_reset_leaks_no_frames compiles for its
-    # fresh resets (the reset does not depend on the episode length), a persistent-cache hit there.
+    # The env API under a plain vmap, as a user batches it (VmapAutoReset is tested below).
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
     states = jax.jit(jax.vmap(env.reset))(keys)
     chex.assert_shape(states.obs, (2, H, W, 9))
@@ -162,101 +161,107 @@ def test_bad_task_state_and_shapes_are_clear_errors(env):
 
 
 @pytest.mark.slow
-def test_truncation_at_the_time_limit_not_termination(env, jit_reset):
-    """1000 control steps = 125 agent steps at action repeat 8: truncated exactly then."""
-    @jax.jit
-    def rollout(state):
-        def body(s, _):
-            s = env.step(s, jnp.zeros(1))
-            return s, (s.truncated, s.done)
-        return jax.lax.scan(body, state, length=env.max_agent_steps)
-
-    final, (truncated, done) = rollout(jit_reset(jax.random.PRNGKey(0)))
-    truncated, done = np.asarray(truncated), np.asarray(done)
-    assert not truncated[:-1].any() and truncated[-1]
-    assert not done.any()
-    assert int(final.info["step"]) * env.action_repeat == envs.EPISODE_CONTROL_STEPS
+def test_truncation_at_the_time_limit_not_termination(env, jit_reset, jit_step):
+    """1000 control steps = 125 agent steps at action repeat 8: truncated exactly then. (Stepped by
+    the module's step program, one agent step per call: a scanned rollout would compile another.)"""
+    state, truncated, done = jit_reset(jax.random.PRNGKey(0)), [], []
+    for _ in range(env.max_agent_steps):
+        state = jit_step(state, jnp.zeros(1))
+        truncated.append(bool(state.truncated))
+        done.append(bool(state.done))
+    assert not any(truncated[:-1]) and truncated[-1]
+    assert not any(done)
+    assert int(state.info["step"]) * env.action_repeat == envs.EPISODE_CONTROL_STEPS
     # A DMC return is bounded by the number of control steps.
-    assert 0 < float(final.metrics["episode_return"]) <= envs.EPISODE_CONTROL_STEPS
+    assert 0 < float(state.metrics["episode_return"]) <= envs.EPISODE_CONTROL_STEPS
+
+
+class CountingResets:
+    """An env that counts its resets as they are traced."""
+
+    def __init__(self, env):
+        self.env, self.traced = env, 0
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, key):
+        self.traced += 1
+        return self.env.reset(key)
+
+
+@pytest.fixture(scope="module")
+def grouped(short_env):
+    """4 envs of 4-step episodes in reset groups 0-1 and 2-3, as the training loop batches them, and
+    its two compiled programs (MJX compiles slowly on CPU): the resets from given keys and the
+    grouped step (for which no restart is an all-False one). Resets are counted as they are traced."""
+    counting = CountingResets(short_env)
+    batched = envs.VmapAutoReset(counting, num_envs=4, groups=[[0, 1], [2, 3]])
+    reset, step = jax.jit(batched.reset_from_keys), jax.jit(batched.step)
+    state = reset(jax.random.split(jax.random.PRNGKey(3), 4))
+    traced_by_reset = counting.traced
+    step(state, jnp.zeros((4, 1)), jnp.zeros((4,), bool))
+    return dict(reset=reset, step=step, start=state, resets_in_step=counting.traced - traced_by_reset)
 
 
 @pytest.mark.slow
-def test_auto_reset_leaks_no_frames(short_env):
-    batched = envs.VmapAutoReset(short_env, num_envs=2)
-    state = jax.jit(batched.reset)(jax.random.PRNGKey(7))
-    step = jax.jit(batched.step)
-    actions = jnp.full((2, 1), 0.8)
+def test_auto_reset_leaks_no_frames(short_env, grouped):
+    reset, step = grouped["reset"], grouped["step"]
+    state = reset(jax.random.split(jax.random.PRNGKey(7), 4))
+    actions, nobody = jnp.full((4, 1), 0.8, jnp.float32), jnp.zeros((4,), bool)  # strong types: the traced step
     for _ in range(short_env.max_agent_steps - 1):
-        state = step(state, actions)
+        state = step(state, actions, nobody)
         assert not np.asarray(state.truncated).any()
     before = state
-    state = step(state, actions)  # the time limit ends both episodes here
+    state = step(state, actions, nobody)  # the time limit ends every episode here
     assert np.asarray(state.truncated).all()
     # The new episode's stack is one fresh frame repeated: no frame of the old episode.
     np.testing.assert_array_equal(state.obs[..., :3], state.obs[..., 3:6])
     np.testing.assert_array_equal(state.obs[..., :3], state.obs[..., 6:])
     # ... and it is exactly a fresh reset from the env's key.
-    fresh = jax.jit(jax.vmap(short_env.reset))(jax.vmap(jax.random.split)(before.info["rng"])[:, 1])
+    fresh = reset(jax.vmap(jax.random.split)(before.info["rng"])[:, 1])
     np.testing.assert_array_equal(state.obs, fresh.obs)
-    assert np.asarray(state.info["step"]).tolist() == [0, 0]
-    assert np.asarray(state.metrics["episode_return"]).tolist() == [0.0, 0.0]
+    assert np.asarray(state.info["step"]).tolist() == [0] * 4
+    assert np.asarray(state.metrics["episode_return"]).tolist() == [0.0] * 4
     # The ended episode's last observation and return are kept for replay and logging.
     np.testing.assert_array_equal(state.info["terminal_obs"][..., :6], before.obs[..., 3:])
     assert (np.asarray(state.info["terminal_return"]) > 0).all()
     # The next step continues the new episode.
-    state = step(state, actions)
-    assert not np.asarray(state.truncated).any() and np.asarray(state.info["step"]).tolist() == [1, 1]
+    state = step(state, actions, nobody)
+    assert not np.asarray(state.truncated).any() and np.asarray(state.info["step"]).tolist() == [1] * 4
 
 
 @pytest.mark.slow
-def test_reset_groups_restart_only_their_own_envs(short_env):
+def test_reset_groups_restart_only_their_own_envs(short_env, grouped):
     """Envs 0-1 (one group) and 2-3 (another): a forced restart in the second group leaves the
     first group's states bit for bit and resets only the env that restarts (the other env of its
     group keeps its episode and its key); groups of one size share one traced reset."""
-    class CountingResets:  # the env, counting its resets as they are traced
-        def __init__(self, env):
-            self.env, self.traced = env, 0
-
-        def __getattr__(self, name):
-            return getattr(self.env, name)
-
-        def reset(self, key):
-            self.traced += 1
-            return self.env.reset(key)
-
-    counting = CountingResets(short_env)
-    batched = envs.VmapAutoReset(counting, num_envs=4, groups=[[0, 1], [2, 3]])
-    # Two compiled programs (MJX compiles slowly on CPU): the resets from given keys, and the
-    # grouped step, for which no restart is an all-False one.
-    reset, step = jax.jit(batched.reset_from_keys), jax.jit(batched.step)
-    state = reset(jax.random.split(jax.random.PRNGKey(3), 4))
-    resets_in_reset = counting.traced
-    actions, nobody = jnp.full((4, 1), 0.5), jnp.zeros((4,), bool)
-    state = step(state, actions, nobody)
-    resets_in_step = counting.traced - resets_in_reset
+    reset, step = grouped["reset"], grouped["step"]
+    actions, nobody = jnp.full((4, 1), 0.5, jnp.float32), jnp.zeros((4,), bool)
+    state = step(grouped["start"], actions, nobody)
     assert np.asarray(state.info["step"]).tolist() == [1, 1, 1, 1]
     restart = jnp.array([False, False, True, False])
-    grouped, stepped_only = step(state, actions, restart), step(state, actions, nobody)
+    grouped_step, stepped_only = step(state, actions, restart), step(state, actions, nobody)
     fresh = reset(jax.vmap(jax.random.split)(state.info["rng"])[:, 1])
     # Compared on the host: indexing each of the state's many leaves on the device compiles a
     # gather per leaf shape (~40 s cold).
-    grouped, stepped_only, fresh = jax.device_get((grouped, stepped_only, fresh))
+    grouped_step, stepped_only, fresh = jax.device_get((grouped_step, stepped_only, fresh))
     at = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
     for i in (0, 1, 3):  # not restarted: as if nothing restarted anywhere, key included
-        chex.assert_trees_all_equal(at(grouped, i), at(stepped_only, i))
+        chex.assert_trees_all_equal(at(grouped_step, i), at(stepped_only, i))
     # The restarted env: a fresh episode from its own next key, which reports this step's flags and
     # keeps the discarded step's observation as terminal_obs (a forced restart ends no episode: return 0).
     expected = at(fresh, 2).replace(done=stepped_only.done[2], truncated=stepped_only.truncated[2],
                                     reward=stepped_only.reward[2],
                                     info={**at(fresh.info, 2), "terminal_obs": stepped_only.obs[2],
                                           "terminal_return": np.zeros((), np.float32)})
-    chex.assert_trees_all_equal(at(grouped, 2), expected)
-    assert not np.array_equal(np.asarray(grouped.info["rng"][2]), np.asarray(state.info["rng"][2]))
-    assert np.asarray(grouped.info["step"]).tolist() == [2, 2, 0, 2]
+    chex.assert_trees_all_equal(at(grouped_step, 2), expected)
+    assert not np.array_equal(np.asarray(grouped_step.info["rng"][2]), np.asarray(state.info["rng"][2]))
+    assert np.asarray(grouped_step.info["step"]).tolist() == [2, 2, 0, 2]
     # Groups of one size share one traced reset in a loop (the evaluation cohorts: one copy of the
     # reset in the program however many there are); a group of another size has one of its own
     # (traced only).
-    assert resets_in_step == 1
+    assert grouped["resets_in_step"] == 1
     counting = CountingResets(short_env)
     jax.make_jaxpr(envs.VmapAutoReset(counting, num_envs=4, groups=[[0, 1], [2], [3]]).step)(state, actions, restart)
     assert counting.traced == 2
