@@ -160,10 +160,10 @@ def test_bad_task_state_and_shapes_are_clear_errors(env):
         env.reset_to(jnp.zeros(5), jnp.zeros(2))
 
 
-@pytest.mark.slow
 def test_truncation_at_the_time_limit_not_termination(env, jit_reset, jit_step):
     """1000 control steps = 125 agent steps at action repeat 8: truncated exactly then. (Stepped by
-    the module's step program, one agent step per call: a scanned rollout would compile another.)"""
+    the module's step program, one agent step per call: a scanned rollout would compile another,
+    and this check is then cheap enough for the fast lane.)"""
     state, truncated, done = jit_reset(jax.random.PRNGKey(0)), [], []
     for _ in range(env.max_agent_steps):
         state = jit_step(state, jnp.zeros(1))
