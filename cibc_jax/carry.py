@@ -112,13 +112,17 @@ def policies(agent, agents, n_seeds: int):
 
 
 def init_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
-    """A fresh carry: agents, empty buffers (each holding its envs' first frames), reset envs.
+    """A fresh carry: agents, empty buffers (each holding its envs' first frames), reset envs
+    (`init_carry_program`'s, compiled for this call; `runner.fresh_carry` keeps the program)."""
+    return init_carry_program(agent, env, layout, replay_capacity, seed)()
 
-    Built by one compiled program (op by op it compiled ~360 small programs: 18 s of a tiny CPU
-    run's start), and strongly typed: a weakly typed leaf here made the chunk's program differ from
-    a resumed run's (a checkpoint restores strong types), so a resume missed the compilation cache.
-    """
-    return jax.jit(lambda: strongly_typed(fresh_carry(agent, env, layout, replay_capacity, seed)))()
+
+def init_carry_program(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int):
+    """The jitted `() -> Carry` that builds a fresh carry: one compiled program (op by op it compiled
+    ~360 small programs: 18 s of a tiny CPU run's start), strongly typed: a weakly typed leaf here
+    made the chunk's program differ from a resumed run's (a checkpoint restores strong types), so a
+    resume missed the compilation cache."""
+    return jax.jit(lambda: strongly_typed(fresh_carry(agent, env, layout, replay_capacity, seed)))
 
 
 def strongly_typed(tree):
@@ -134,12 +138,12 @@ def _seed_keys(seed: int, n_seeds: int):
 
 
 def initial_agents(agent, env: envs.Env, n_seeds: int, seed: int):
-    """The agents a fresh carry starts from (what evaluation 0 runs), alone: cheaper to build than the carry."""
+    """The agents a fresh carry starts from (what evaluation 0 runs), from the seeds' agent keys."""
     return seeds.init_seeds(agent, _seed_keys(seed, n_seeds)[1][:, 0], env.observation_shape, env.action_size)
 
 
 def fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed: int) -> Carry:
-    """`init_carry`'s computation, untraced (what a caller jits, or keeps jitted: runner, programs.py)."""
+    """`init_carry`'s computation, untraced (what `init_carry_program` jits)."""
     n_seeds, n_train, per_seed_envs = layout.seeds, layout.num_envs, layout.envs_per_seed
     root, per_seed = _seed_keys(seed, n_seeds)
     agents = initial_agents(agent, env, n_seeds, seed)

@@ -132,7 +132,7 @@ def episodes_program(cfg, agent, env, n: int):
             return total, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first(start), physics)
         return rollout
 
-    key = (agent, cfg.task, tuple(sorted(cfg.env_kwargs().items())), cfg.seed_loop, n)
+    key = (agent, *programs.env_key(cfg), cfg.seed_loop, n)
     return programs.cached("evaluate", key, build)
 
 
@@ -149,7 +149,7 @@ def video_program(cfg, env, video_size: int | None = None):
                                                                         "width": video_size})
         return jax.jit(lambda physics: jax.lax.map(render_env.render, physics))
 
-    return programs.cached("video", (cfg.task, tuple(sorted(cfg.env_kwargs().items())), video_size), build)
+    return programs.cached("video", (*programs.env_key(cfg), video_size), build)
 
 
 def main(argv=None) -> int:

@@ -40,7 +40,7 @@ import numpy as np
 
 from cibc_jax import envs, replay, seeds
 # The carry's types and the fresh carry live in carry.py; they are loop's API too (loop.Carry, loop.init_carry).
-from cibc_jax.carry import (Carry, Evals, Layout, Stats, fresh_carry, init_carry, initial_agents,  # noqa: F401
+from cibc_jax.carry import (Carry, Evals, Layout, Stats, fresh_carry, init_carry, init_carry_program,  # noqa: F401
                             metric_shapes, policies, reset_stats, sample_batch, start_evaluation, strongly_typed)
 
 

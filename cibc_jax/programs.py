@@ -34,6 +34,11 @@ def cached(kind: str, key: Hashable, build: Callable[[], Any]) -> Any:
     return value
 
 
+def env_key(cfg) -> tuple:
+    """What determines a config's env (`envs.make(cfg.task, **cfg.env_kwargs())`), as a key."""
+    return cfg.task, tuple(sorted(cfg.env_kwargs().items()))
+
+
 def avals(tree: Any) -> tuple:
     """A pytree's structure and every leaf's shape, dtype and weak type: what a program is traced for."""
     leaves, treedef = jax.tree.flatten(tree)

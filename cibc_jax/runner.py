@@ -190,15 +190,14 @@ def _layout(cfg: TrainConfig, schedule: Schedule, env: envs.Env) -> loop.Layout:
 
 def _program_key(cfg: TrainConfig, agent, layout: loop.Layout, used) -> tuple:
     """What determines a run's programs: the agent, the task's env, the layout, the devices (programs.py)."""
-    return (agent, cfg.task, tuple(sorted(cfg.env_kwargs().items())), layout, tuple(d.id for d in used))
+    return (agent, *programs.env_key(cfg), layout, tuple(d.id for d in used))
 
 
 def fresh_carry(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, used) -> loop.Carry:
     """The run's first carry (`loop.init_carry`), from the program kept for this run (programs.py):
     what a run starts from, and what a test compares evaluation 0 with, without compiling again."""
     build = programs.cached("init_carry", _program_key(cfg, agent, layout, used) + (cfg.replay_capacity, cfg.seed),
-                            lambda: jax.jit(lambda: loop.strongly_typed(
-                                loop.fresh_carry(agent, env, layout, cfg.replay_capacity, cfg.seed))))
+                            lambda: loop.init_carry_program(agent, env, layout, cfg.replay_capacity, cfg.seed))
     return build()
 
 

@@ -27,6 +27,14 @@ pytestmark = pytest.mark.slow
 SAID = []  # what the full run said
 
 
+def _fresh_carry(cfg, agent):
+    """(the run's first carry, its env, its layout): the carry from the program the run itself kept
+    (a restore template of the run's types, and what evaluation 0 ran), without compiling again."""
+    env = envs.make(cfg.task, **cfg.env_kwargs())
+    layout = runner._layout(cfg, runner.make_schedule(cfg), env)
+    return runner.fresh_carry(cfg, agent, env, layout, seeds.resolve_devices("all", cfg.seeds)), env, layout
+
+
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("full") / "run")
@@ -90,9 +98,7 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
     out = str(tmp_path / "paused")
     first = runner.train(TINY, out, progress=False, stop_after_iterations=64, say=lambda _: None)
     assert not first.complete and first.frames == 1024 and first.checkpoint.endswith("iter_000000064")
-    env = envs.make(TINY.task, **TINY.env_kwargs())
-    template = runner.fresh_carry(TINY, make_agent(TINY), env, runner._layout(TINY, runner.make_schedule(TINY), env),
-                                  seeds.resolve_devices("all", TINY.seeds))  # the run's kept program
+    template, _, _ = _fresh_carry(TINY, make_agent(TINY))
     at_64, _ = rd.RunDir(out).restore(template, TINY)
     # A restored carry has the fresh one's types, weak types included, so the resumed run's program
     # is the fresh run's and hits the compilation cache (a weakly typed leaf once made it recompile).
@@ -135,10 +141,8 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
     ways, each split once more as the auto-reset splits an env's rng before its reset."""
     from cibc_jax import evaluate
     out, result = full_run
-    env = envs.make(TINY.task, **TINY.env_kwargs())
     agent = make_agent(TINY)
-    layout = runner._layout(TINY, runner.make_schedule(TINY), env)
-    fresh = runner.fresh_carry(TINY, agent, env, layout, seeds.resolve_devices("all", TINY.seeds))  # kept program
+    fresh, env, layout = _fresh_carry(TINY, agent)
     carry, _ = rd.RunDir(out).restore(fresh, TINY)
     rollout = evaluate.episodes_program(TINY, agent, env, TINY.eval_episodes)
 
@@ -216,9 +220,7 @@ def test_a_second_agent_plugs_into_the_loop_with_one_update_every_other_iteratio
     assert 0 < train_row["mean_reward"][0] <= 8  # cartpole rewards, 8 control steps per agent step
     # 32 iterations of 8 frames; updates from iteration 7 on (8 agent steps in the buffer), on the odd
     # iterations 7, 9, ..., 31: 13 updates, counted by the agent itself and by the row.
-    env = envs.make(cfg.task, **cfg.env_kwargs())
-    template = runner.fresh_carry(cfg, RandomAgent(), env, runner._layout(cfg, runner.make_schedule(cfg), env),
-                                  seeds.resolve_devices("all", cfg.seeds))
+    template, _, _ = _fresh_carry(cfg, RandomAgent())
     final, _ = rd.RunDir(out).restore(template, cfg)
     assert int(final.agents["updates"][0]) == 13 and train_row["updates"] == 13
     with pytest.raises(TypeError, match="lacks"):
