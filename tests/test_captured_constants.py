@@ -44,7 +44,10 @@ def tiny_program():
     env = envs.make(cfg.task, **cfg.env_kwargs())
     agent = make_agent(cfg)
     layout = runner._layout(cfg, make_schedule(cfg), env)
-    carry = loop.init_carry(agent, env, layout, cfg.replay_capacity, cfg.seed)
+    # A carry of the fresh carry's shapes and dtypes, all zeros: tracing needs no more, and building
+    # the real one compiled its program (~20 s) for nothing.
+    shapes = jax.eval_shape(loop.init_carry_program(agent, env, layout, cfg.replay_capacity, cfg.seed))
+    carry = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     return cfg, env, agent, layout, carry
 
 

@@ -242,14 +242,17 @@ _STEP_PROGRAMS: dict = {}
 
 
 def _control_step_program(env):
-    """`step(qpos, qvel, act, action) -> qpos`, vmapped, from one jitted program per number of
+    """`step(qpos, qvel, act, action) -> qpos` over a batch of states, from one jitted program per number of
     substeps that takes the MJX model as an argument: tasks whose models differ only in values
     (walker's three, cartpole's four, hopper's two; quadruped's walk and run and reacher's easy and
     hard differ in a plane's or a contact-free target's size) share a compiled program, as does the
     touch-down test; jit retraces for a model of another structure. Tracing and compiling a step
     costs 10-50 s; a second trace pays its tracing and lowering again (quadruped: ~19 s) even where
     the persistent cache then holds the compiled program, and it may miss that cache (MJX's private
-    functions can be named differently in a second lowering)."""
+    functions can be named differently in a second lowering). The states go one by one (`lax.map`):
+    it traces and compiles a fifth to a third faster than `vmap` (quadruped 34 -> 27 s, finger_spin
+    23 -> 17 s) and runs as fast; each state's solver also stops at its own convergence, as MuJoCo's
+    does, rather than at the batch's."""
     sim = env.sim
     if sim.n_substeps not in _STEP_PROGRAMS:
         @jax.jit
@@ -260,15 +263,15 @@ def _control_step_program(env):
                 data = physics.make_data(q, v)
                 data = data.replace(act=jnp.asarray(a, data.act.dtype).reshape(data.act.shape))
                 return physics.control_step(data, u).qpos
-            return jax.vmap(one)(qpos, qvel, act, action)
+            return jax.lax.map(lambda state: one(*state), (qpos, qvel, act, action))
         _STEP_PROGRAMS[sim.n_substeps] = step
     return functools.partial(_STEP_PROGRAMS[sim.n_substeps], sim.model)
 
 
 def one_step_from_states(env, ref, chunk: int = 8):
-    """qpos after one control step from each recorded state, `chunk` states per vmapped call (one
-    vmap over all ~90 states of quadruped deadlocked XLA's CPU runtime, twice, with every thread
-    waiting; chunks of 8 do not)."""
+    """qpos after one control step from each recorded state, `chunk` states per call (one shape for
+    every call of a task; one vmap over all ~90 states of quadruped once deadlocked XLA's CPU runtime,
+    twice, with every thread waiting)."""
     step = _control_step_program(env)
     inputs = [np.asarray(ref[name], np.float32) for name in ("dyn_qpos", "dyn_qvel", "dyn_act", "dyn_action")]
     n = len(inputs[0])
@@ -327,9 +330,12 @@ def test_reset_distribution_parity(task):
     env, ref = ours(task), dm_resets(task)
 
     @jax.jit
-    def initial(keys):  # reset's physics without its first frame (Env.initial_physics)
-        data, task_state, _ = jax.vmap(env.initial_physics)(keys)
-        return data.qpos, task_state
+    def initial(keys):  # reset's physics without its first frame (Env.initial_physics), key by key:
+        # lax.map traces and compiles a quarter faster than vmap (finger 18 -> 13 s, cheetah 18 -> 14 s)
+        def one(key):
+            data, task_state, _ = env.initial_physics(key)
+            return data.qpos, task_state
+        return jax.lax.map(one, keys)
 
     qpos, task_state = initial(jax.random.split(jax.random.PRNGKey(42), N_RESETS))
     qpos = np.asarray(qpos, np.float64)
