@@ -251,8 +251,7 @@ def _control_step_program(env):
     the persistent cache then holds the compiled program, and it may miss that cache (MJX's private
     functions can be named differently in a second lowering). The states go one by one (`lax.map`):
     it traces and compiles a fifth to a third faster than `vmap` (quadruped 34 -> 27 s, finger_spin
-    23 -> 17 s) and runs as fast; each state's solver also stops at its own convergence, as MuJoCo's
-    does, rather than at the batch's."""
+    23 -> 17 s) and runs as fast."""
     sim = env.sim
     if sim.n_substeps not in _STEP_PROGRAMS:
         @jax.jit
