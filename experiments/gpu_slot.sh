@@ -1,8 +1,17 @@
 #!/usr/bin/env bash
-# One GPU slot of a few minutes: the device measurements in priority order, each figure written
-# to RES the moment it exists, so a slot that ends early still leaves everything before it.
+# A GPU slot: the device measurements and runs, each result written to RES the moment it exists,
+# so a slot that ends early still leaves everything before it.
 #
+#   bash experiments/gpu_slot.sh owed SECONDS RES [--dry-run]
+#       the benchmarks of experiments/owed.toml (at most 5 minutes), then every owed entry that is
+#       not done and fits the time left, in order (experiments/owed.py decides). RES mirrors the
+#       repository: RES/results/TASK/NAME holds each run's record (config.json, metrics.jsonl
+#       copied every 10 s, then run_summary.json and curve.png) and can be copied into results/
+#       as it is; RES/bench the benchmarks' JSON and text; RES/logs each run's log; RES/slot.log
+#       the slot's. --dry-run prints the plan and runs nothing. SLOT_COMMIT (the commit of the tree
+#       sent) goes into each record's source.json.
 #   STEPS="update train before stages drq" bash experiments/gpu_slot.sh RES
+#       the named steps only, their files in RES.
 #
 # Start it detached (`.whl/detach.sh NAME SECONDS -- bash experiments/gpu_slot.sh RES`) and copy
 # RES out at the end of every command (`experiments/gpu_pack.sh RES OUT`). Steps:
@@ -19,7 +28,15 @@
 # JAX's persistent compilation cache is JAX_CACHE (default .jax_cache_gpu): carry it to the next
 # machine with the same jax, jaxlib and card and the programs load instead of compiling.
 set -u
-res=${1:?usage: gpu_slot.sh RES}
+usage="usage: gpu_slot.sh owed SECONDS RES [--dry-run]  |  STEPS=... gpu_slot.sh RES"
+mode=steps
+if [ "${1:-}" = owed ]; then
+  mode=owed; slot_seconds=${2:?$usage}; res=${3:?$usage}
+  if [ "${4:-}" = --dry-run ]; then exec python3 "$(dirname "$0")/owed.py" plan "$slot_seconds" --owed "${OWED:-$(dirname "$0")/owed.toml}" --root . --root "$res"; fi
+  deadline=$(( $(date +%s) + ${slot_seconds%.*} ))
+else
+  res=${1:?$usage}
+fi
 mkdir -p "$res"; res=$(cd "$res" && pwd)   # absolute: steps change directory
 # PYTHONHASHSEED=0: needed for cache hits under jax 0.10 only (README, 'Compilation cache'); harmless under 0.11.
 export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-$PWD/.jax_cache_gpu}
@@ -28,7 +45,8 @@ here=$(cd "$(dirname "$0")" && pwd)
 # --line-buffered: a step cut by the slot's end still leaves its lines in its .txt.
 quiet() { grep --line-buffered -v -i "failed to import warp" || true; }
 stamp() { echo "== $(date -u +%T) $*" | tee -a "$res/slot.log"; }
-stamp "slot start: ${STEPS:=update train before stages drq}"
+[ $mode = owed ] && STEPS="owed ${slot_seconds}s" || : "${STEPS:=update train before stages drq}"
+stamp "slot start: $STEPS${SLOT_COMMIT:+ (commit $SLOT_COMMIT)}"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >> "$res/slot.log" 2>&1
 python3 -c 'import jax, flax, optax, mujoco; print("jax", jax.__version__, jax.devices()[0].device_kind,
 "flax", flax.__version__, "optax", optax.__version__, "mujoco", mujoco.__version__)' >> "$res/slot.log" 2>&1
@@ -100,8 +118,60 @@ step_env() {
     --steps 10 --out "$res/bench_env.json" 2>&1 | quiet | tee "$res/bench_env.txt"
 }
 
-for step in $STEPS; do
-  stamp "$step"
-  "step_$step" >> "$res/slot.log" 2>&1
-done
+# One owed run: its record in RES/RECORD, copied while it runs; killed at the slot's deadline.
+run_owed() {
+  local name=$1 record=$2 kind=$3 command=$4 limit=$5
+  local rec="$res/$record" log="$res/logs/$name.log" run=runs/$name
+  mkdir -p "$rec" "$res/logs"; rm -rf "$run"
+  python3 - "$rec/source.json" "$name" "$command" <<'PY'
+import json, os, subprocess, sys, time
+try:
+    card = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+                          capture_output=True, text=True).stdout.strip() or None
+except OSError:
+    card = None
+json.dump(dict(entry=sys.argv[2], command=sys.argv[3], commit=os.environ.get("SLOT_COMMIT"), card=card,
+               date=time.strftime("%Y-%m-%d", time.gmtime())), open(sys.argv[1], "w"), indent=1)
+PY
+  if [ "$kind" != run ]; then
+    timeout "$limit" bash -c "$command" > "$log" 2>&1; echo "$name exit $?" >> "$log"; tail -n 3 "$log"; return
+  fi
+  ( while sleep 10; do cp "$run/config.json" "$run/metrics.jsonl" "$rec/" 2>/dev/null; done ) & local copier=$!
+  timeout "$limit" bash -c "$command --out $run --no-progress" 2>&1 | quiet > "$log"
+  echo "$name exit ${PIPESTATUS[0]}" >> "$log"
+  kill $copier 2>/dev/null; wait $copier 2>/dev/null
+  cp "$run/config.json" "$run/metrics.jsonl" "$rec/" 2>/dev/null
+  python3 "$here/run_summary.py" "$run" --json "$rec/run_summary.json" > "$res/logs/$name.summary.txt" 2>&1
+  python3 "$here/plot.py" "$run" --out "$rec/curve.png" >> "$res/logs/$name.summary.txt" 2>&1
+  tail -n 3 "$log"; cat "$res/logs/$name.summary.txt"
+}
+
+if [ $mode = steps ]; then
+  for step in $STEPS; do
+    stamp "$step"
+    "step_$step" >> "$res/slot.log" 2>&1
+  done
+else
+  slot_res=$res; owed=${OWED:-$here/owed.toml}; mkdir -p "$slot_res/bench"
+  # The benchmarks of today's code first; each step's limit from owed.py (the seeds step runs twice).
+  while IFS=$'\t' read -r step limit what; do
+    stamp "bench $step (${limit}s): $what"
+    case $step in
+      seeds) SEEDS_SECONDS=$(( limit / 2 )) ;; stages) STAGES_SECONDS=$limit ;; conv) CONV_SECONDS=$limit ;;
+      update) UPDATE_SECONDS=$limit ;; env) ENV_SECONDS=$limit ;;
+    esac
+    ( res=$slot_res/bench; CONFIGS=${CONFIGS:-1x20 5x20:vmap:seedwise} STAGES_ARGS=${STAGES_ARGS:---no-breakdown} \
+      PROFILE=${PROFILE-} "step_$step" ) >> "$slot_res/slot.log" 2>&1
+  done < <(python3 "$here/owed.py" bench "$slot_seconds" --owed "$owed")
+  tried=()
+  while :; do
+    left=$(( deadline - $(date +%s) ))
+    line=$(python3 "$here/owed.py" next "$left" --owed "$owed" --root . --root "$slot_res" "${tried[@]/#/--skip=}") || break
+    [ -n "$line" ] || { stamp "nothing owed fits the ${left}s left"; break; }
+    IFS=$'\t' read -r name record kind command <<< "$line"
+    tried+=("$name")
+    stamp "owed $name (${left}s left) -> $record"
+    run_owed "$name" "$record" "$kind" "$command" $(( left - 20 )) >> "$slot_res/slot.log" 2>&1
+  done
+fi
 stamp "slot done"

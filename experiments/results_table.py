@@ -93,10 +93,19 @@ def variant_of(cfg: dict) -> str:
         (style, content)]
 
 
-def setting_of(cfg: dict) -> str:
+def setting_of(cfg: dict, commit: str | None = None) -> str:
+    """The run's setting; with the commit of its code (its source.json) where known, so that runs of
+    different code are never pooled."""
     agent = cfg.get("agent", {})
     return (f"{cfg.get('num_envs', 1)} env/seed, batch {cfg.get('batch_size')}, {cfg.get('height')}px, "
-            f"{agent.get('compute_dtype', 'float32')}")
+            f"{agent.get('compute_dtype', 'float32')}" + (f", code {commit}" if commit else ""))
+
+
+def read_json(path: str) -> dict:
+    if not os.path.isfile(path):
+        return {}
+    with open(path) as f:
+        return json.load(f)
 
 
 @dataclasses.dataclass
@@ -120,13 +129,10 @@ def find_records(root: str) -> list[Record]:
             continue
         cfg = rd.read_config_json(here)
         evals = {r["frames"]: r["eval_return"] for r in rd.read_rows(here, "eval")}
-        device = None
-        summary = os.path.join(here, "run_summary.json")
-        if os.path.isfile(summary):
-            with open(summary) as f:
-                device = json.load(f).get("device")
+        device = read_json(os.path.join(here, "run_summary.json")).get("device")
+        commit = read_json(os.path.join(here, "source.json")).get("commit")   # gpu_slot.sh owed writes it
         cpu = os.path.relpath(here, root).split(os.sep)[0] == "cpu"
-        records.append(Record(here, cfg["task"], variant_of(cfg), setting_of(cfg), cpu, evals, device))
+        records.append(Record(here, cfg["task"], variant_of(cfg), setting_of(cfg, commit), cpu, evals, device))
     return records
 
 

@@ -105,3 +105,18 @@ def test_drqv2_published_curves_sit_beside_ours_with_a_t_interval(tmp_path):
     np.testing.assert_allclose(mean, [20.0, 200.0, 600.0])
     np.testing.assert_allclose(ci, [0.0, half, 3 * half], atol=1e-9)
     assert os.path.getsize(tmp_path / "plots" / "walker_walk.png") > 0
+
+
+def test_records_of_different_code_are_not_pooled(tmp_path):
+    root = tmp_path / "results"
+    for name, commit, returns in (("old", "136bfcb", [100.0, 120.0]), ("new", "abc1234", [300.0, 340.0]),
+                                  ("new_more", "abc1234", [320.0])):
+        _record(str(root / "walker_walk" / name), "walker_walk", {100_000: returns})
+        (root / "walker_walk" / name / "source.json").write_text(json.dumps({"commit": commit}))
+    text = results_table.build(str(root), str(tmp_path / "RESULTS.md"), None)
+    at_100k = text[text.index("### 100k"):text.index("### 500k")]
+    rows = {line.split(" | ")[1]: line for line in at_100k.splitlines() if line.startswith("| walker_walk")}
+    assert sorted(rows) == ["20 env/seed, batch 512, 84px, bfloat16, code 136bfcb",
+                            "20 env/seed, batch 512, 84px, bfloat16, code abc1234"]
+    assert "110 ±" in rows["20 env/seed, batch 512, 84px, bfloat16, code 136bfcb"]
+    assert "320 ± 50 (n=3)" in rows["20 env/seed, batch 512, 84px, bfloat16, code abc1234"]   # t_{.975,2}*20/sqrt 3
