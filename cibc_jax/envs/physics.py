@@ -1,14 +1,13 @@
 """Loading DMC models onto MJX, and the physics step with dm_control's semantics.
 
 Every model comes from dm_control's own package
-(`dm_control.suite.<domain>.get_model_and_assets()`); the only changes are the MJX
+(`dm_control.suite.<domain>.get_model_and_assets()`, through `Task.load_model`); the only changes are the MJX
 adjustments listed in `MJX_ADJUSTMENTS` (and documented in docs/DESIGN.md) plus the
 model edits dm_control's own tasks make in `initialize_episode`.
 """
 from __future__ import annotations
 
 import copy
-import importlib
 from typing import Callable
 
 import jax
@@ -32,13 +31,6 @@ MJX_ADJUSTMENTS = {
                              "(envs/mjx_contact.py).",
 }
 use_mujoco_capsule_frames()  # before anything is traced
-
-
-def load_dm_control_model(domain: str) -> mujoco.MjModel:
-    """The domain's MjModel, compiled from dm_control's XML and assets."""
-    module = importlib.import_module(f"dm_control.suite.{domain}")
-    xml, assets = module.get_model_and_assets()
-    return mujoco.MjModel.from_xml_string(xml, assets)
 
 
 def adjust_for_mjx(model: mujoco.MjModel, iterations: int, ls_iterations: int) -> None:

@@ -24,6 +24,12 @@ their type, in their own or their material's colour.
 Static structure (which geoms, their types, colours) is read once from the
 `mujoco.MjModel` in Python; only poses come from the traced `mjx.Data`, so the
 renderer jits, vmaps and runs on CPU, GPU and TPU.
+
+Colour shifts (DMC-GB's settings, `envs/colors.py`): built with a `ColorProbe`, `rgb(data,
+setting)` takes a traced (4, 3) setting and recolours the floor's checker texels (each texel is
+the setting's rgb1, rgb2 or the kept mark colour, as MuJoCo's compiled texture would be), the
+`self` material's geoms and sites, and the skybox gradient (its rgb1 weight per texel times the
+change of rgb1). Without a setting the image is computed exactly as without a probe.
 """
 from __future__ import annotations
 
@@ -220,12 +226,13 @@ class Renderer:
       model: the compiled `mujoco.MjModel` (only static fields are read).
       height, width: image size in pixels.
       camera_id: the camera to render (DMC pixel RL uses camera 0; quadruped 2).
+      colors: a `colors.ColorProbe` of the model, for `rgb(data, setting)`; None: no colour shifts.
 
     Raises:
       ValueError: for a camera id out of range, or visible mesh/height-field geoms.
     """
 
-    def __init__(self, model: mujoco.MjModel, height: int, width: int, camera_id: int = 0):
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, camera_id: int = 0, colors=None):
         if not 0 <= camera_id < model.ncam:
             raise ValueError(f"camera_id {camera_id} out of range: the model has {model.ncam} cameras")
         if height <= 0 or width <= 0:
@@ -299,6 +306,7 @@ class Renderer:
                 break
         self.sky_profile = jnp.asarray(profile)
         self.sky_zenith, self.sky_nadir = jnp.asarray(zenith), jnp.asarray(nadir)
+        self.shifts = None if colors is None else self._color_tables(model, colors, textures, tex_of_geom)
         # Reflective materials (the DMC floor) mirror the dark scene; dim them by (1 - reflectance).
         reflect = np.zeros(model.ngeom + model.nsite, np.float32)
         for i in range(model.ngeom):
@@ -327,6 +335,31 @@ class Renderer:
         self.head_ambient = jnp.asarray(head.ambient, jnp.float32) * float(bool(head.active))
         self.head_diffuse = jnp.asarray(head.diffuse, jnp.float32) * float(bool(head.active))
         self.tan_half_fovy = float(np.tan(np.deg2rad(model.cam_fovy[camera_id]) / 2))
+
+    def _color_tables(self, model, probe, textures, tex_of_geom) -> dict:
+        """What a colour setting changes, as arrays: the `self` objects, the grid's texel roles
+        (padded to the texture table), the skybox's rgb1 weights read as `_sky` reads its colours."""
+        self_mat = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "self")
+        own_rgba = lambda rgba: not np.allclose(rgba, _DEFAULT_GEOM_RGBA)  # noqa: E731  (MuJoCo's rule, `_rgba`)
+        is_self = ([self_mat >= 0 and model.geom_matid[i] == self_mat and not own_rgba(model.geom_rgba[i])
+                    for i in range(model.ngeom)]
+                   + [self_mat >= 0 and model.site_matid[i] == self_mat and not own_rgba(model.site_rgba[i])
+                      for i in range(model.nsite)])
+        grid_tex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "grid")
+        grid_k = textures.index(grid_tex) if grid_tex in textures else -1
+        roles = np.zeros(self.tex_table.shape[1:3], np.int32)
+        if grid_k >= 0 and probe.grid_roles is not None:
+            roles[:probe.grid_roles.shape[0], :probe.grid_roles.shape[1]] = probe.grid_roles
+        w_profile, w_zenith, w_nadir = np.zeros(self.sky_profile.shape[0], np.float32), 0.0, 0.0
+        if probe.sky_weight is not None and probe.sky_weight.shape[0] == 6 * probe.sky_weight.shape[1]:
+            face = probe.sky_weight.shape[1]
+            faces = probe.sky_weight.reshape(6, face, face)
+            w_profile, c = np.median(faces[0], axis=1), face // 2
+            w_zenith, w_nadir = faces[2, c, c], faces[3, c, c]
+        return dict(is_self=jnp.asarray(np.asarray(is_self, bool)), grid_k=int(grid_k), grid_roles=jnp.asarray(roles),
+                    grid_mark=jnp.asarray(probe.grid_mark), sky_w_profile=jnp.asarray(w_profile, jnp.float32),
+                    sky_w_zenith=jnp.float32(w_zenith), sky_w_nadir=jnp.float32(w_nadir),
+                    default=jnp.asarray(probe.default, jnp.float32))
 
     # ---------------------------------------------------------------- camera rays
     def rays(self, data) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -392,8 +425,11 @@ class Renderer:
         direction = jnp.where((track | trackcom)[:, None], self.light_dir, direction)
         return pos, direction / jnp.maximum(jnp.linalg.norm(direction, axis=-1, keepdims=True), _EPS)
 
-    def rgb(self, data) -> jnp.ndarray:
-        """The camera image: uint8 (H, W, 3)."""
+    def rgb(self, data, setting=None) -> jnp.ndarray:
+        """The camera image: uint8 (H, W, 3); under a colour `setting` ((4, 3): grid_rgb1, grid_rgb2,
+        self_rgb, skybox_rgb; needs a renderer built with `colors`) where one is given."""
+        if setting is not None and self.shifts is None:
+            raise ValueError("this renderer was built without colors=ColorProbe: it cannot apply a colour setting")
         t, ids, normal, direction = self.cast(data)
         hit = ids >= 0
         safe_ids = jnp.maximum(ids, 0)
@@ -403,8 +439,11 @@ class Renderer:
         # Two-sided lighting, as MuJoCo's renderer: face the normal towards the camera.
         normal = jnp.where(jnp.sum(normal * direction, -1, keepdims=True) > 0, -normal, normal)
 
-        base = self.geom_rgb[safe_ids]
-        base = jnp.where((self.geom_tex[safe_ids] >= 0)[:, None], self._texture(data, safe_ids, point), base)
+        geom_rgb = self.geom_rgb
+        if setting is not None:
+            geom_rgb = jnp.where(self.shifts["is_self"][:, None], setting[2], geom_rgb)
+        base = geom_rgb[safe_ids]
+        base = jnp.where((self.geom_tex[safe_ids] >= 0)[:, None], self._texture(data, safe_ids, point, setting), base)
 
         light_pos, light_dir = self._light_frames(data)
         to_light = jnp.where(self.light_directional[None, :, None], -light_dir[None],
@@ -421,25 +460,33 @@ class Renderer:
         ambient = self.head_ambient + jnp.sum(self.light_ambient * self.light_active[:, None], 0)
         lit = base * (ambient + diffuse + head) * self.geom_dim[safe_ids][:, None]
 
-        sky = self._sky(direction)
+        sky = self._sky(direction, setting)
         colour = jnp.where(hit[:, None], lit, sky)
         image = jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
         return image.reshape(self.height, self.width, 3)
 
-    def _sky(self, direction) -> jnp.ndarray:
-        """Skybox colour along each ray: side-face profile by elevation, up/down faces beyond 45 deg."""
+    def _sky(self, direction, setting=None) -> jnp.ndarray:
+        """Skybox colour along each ray: side-face profile by elevation, up/down faces beyond 45 deg.
+        Under a setting, each texel moves by its rgb1 weight times the change of rgb1 (DMC-GB keeps rgb2)."""
+        profile, zenith, nadir = self.sky_profile, self.sky_zenith, self.sky_nadir
+        if setting is not None:
+            change = setting[3] - self.shifts["default"][3]
+            profile = profile + self.shifts["sky_w_profile"][:, None] * change
+            zenith = zenith + self.shifts["sky_w_zenith"] * change
+            nadir = nadir + self.shifts["sky_w_nadir"] * change
         horizontal = jnp.maximum(jnp.linalg.norm(direction[:, :2], axis=-1), _EPS)
         slope = direction[:, 2] / horizontal          # tan(elevation): height on a side face
-        rows = self.sky_profile.shape[0]
+        rows = profile.shape[0]
         row = jnp.clip(((1 - jnp.clip(slope, -1, 1)) / 2 * (rows - 1)).astype(jnp.int32), 0, rows - 1)
-        side = self.sky_profile[row]
+        side = profile[row]
         # On the up/down faces, blend from the face edge to its centre as the ray steepens.
         steep = jnp.clip(1 - 1 / jnp.maximum(jnp.abs(slope), 1.0), 0, 1)[:, None]
-        pole = jnp.where((slope > 0)[:, None], self.sky_zenith, self.sky_nadir)
+        pole = jnp.where((slope > 0)[:, None], zenith, nadir)
         return jnp.where((jnp.abs(slope) > 1)[:, None], (1 - steep) * side + steep * pole, side)
 
-    def _texture(self, data, ids, point) -> jnp.ndarray:
-        """Colour of 2D-textured geoms at the hit points (planes: local xy coordinates)."""
+    def _texture(self, data, ids, point, setting=None) -> jnp.ndarray:
+        """Colour of 2D-textured geoms at the hit points (planes: local xy coordinates); under a
+        setting, the grid's texels are its rgb1 / rgb2 / the mark colour by role, in MuJoCo's bytes."""
         geoms = jnp.minimum(ids, self.ngeom - 1)  # sites are never textured; keep their lookups in range
         pos = data.geom_xpos[geoms]
         mat = data.geom_xmat[geoms].reshape(-1, 3, 3)
@@ -450,4 +497,9 @@ class Renderer:
         hw = self.tex_shape[tex]
         col = jnp.clip((uv[:, 0] * hw[:, 1]).astype(jnp.int32), 0, hw[:, 1] - 1)
         row = jnp.clip(((1 - uv[:, 1]) * hw[:, 0]).astype(jnp.int32), 0, hw[:, 0] - 1)
-        return self.tex_table[tex, row, col]
+        texel = self.tex_table[tex, row, col]
+        if setting is None or self.shifts["grid_k"] < 0:
+            return texel
+        checker = jnp.stack([setting[0], setting[1], self.shifts["grid_mark"]])     # by role
+        shifted = jnp.floor(checker[self.shifts["grid_roles"][row, col]] * 255.0) / 255.0
+        return jnp.where((tex == self.shifts["grid_k"])[:, None], shifted, texel)

@@ -49,11 +49,15 @@ class VmapAutoReset:
     def reset(self, key: jax.Array) -> State:
         return self.reset_from_keys(jax.random.split(key, self.num_envs))
 
-    def reset_from_keys(self, keys: jax.Array) -> State:
-        """Reset every env from its own key (`keys` has one row per env)."""
+    def reset_from_keys(self, keys: jax.Array, color_sets: jax.Array | None = None) -> State:
+        """Reset every env from its own key (`keys` has one row per env), each drawing its colour
+        settings from its row of `color_sets` ((N, 2) start and count; envs with a palette only)."""
         if keys.shape[0] != self.num_envs:
             raise ValueError(f"expected {self.num_envs} keys, got {keys.shape[0]}")
-        state = jax.vmap(self.env.reset)(keys)
+        if color_sets is None:
+            state = jax.vmap(self.env.reset)(keys)
+        else:
+            state = jax.vmap(self.env.reset)(keys, jnp.asarray(color_sets, jnp.int32))
         return self._annotate(state, state.obs, jnp.zeros(self.num_envs))
 
     def step(self, state: State, action: jax.Array, restart: jax.Array | None = None) -> State:
@@ -83,7 +87,10 @@ class VmapAutoReset:
             part = s if whole else jax.tree.map(lambda x: x[idx], s)
             mask = renew[idx]
             keys = jax.vmap(jax.random.split)(part.info["rng"])           # (n, 2, key)
-            fresh = jax.vmap(self.env.reset)(keys[:, 1])
+            if "color_set" in part.info:   # each env keeps its colour set across episodes
+                fresh = jax.vmap(self.env.reset)(keys[:, 1], part.info["color_set"])
+            else:
+                fresh = jax.vmap(self.env.reset)(keys[:, 1])
             fresh = fresh.replace(done=part.done, truncated=part.truncated, reward=part.reward)
             # The fresh state reports this step's flags (callers see the episode ended).
             merged = jax.tree.map(lambda new, old: pick(mask, new, old), fresh, part)

@@ -1,6 +1,7 @@
 """What a DMC task supplies to the generic pixel env: model edits, initial states, reward."""
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 import jax
@@ -48,10 +49,22 @@ class Task:
         """The default agent step, in control steps: PlaNet's value for its six tasks, else 2."""
         return PLANET_ACTION_REPEAT.get(self.task_name, DEFAULT_ACTION_REPEAT)
 
-    def load_model(self) -> mujoco.MjModel:
-        """dm_control's model of this domain (`get_model_and_assets()`, unless the task builds its own)."""
-        from cibc_jax.envs.physics import load_dm_control_model
-        return load_dm_control_model(self.domain)
+    def xml_and_assets(self) -> tuple[str, dict]:
+        """dm_control's model XML and assets of this domain (`get_model_and_assets()`, unless the task
+        builds its own)."""
+        module = importlib.import_module(f"dm_control.suite.{self.domain}")
+        xml, assets = module.get_model_and_assets()
+        return xml, dict(assets)
+
+    def load_model(self, edit_assets=None) -> mujoco.MjModel:
+        """dm_control's model of this domain, compiled, with `edit_assets` (dict -> dict) applied to
+        its assets first where given (DMC-GB's colour edit; the colour probes)."""
+        xml, assets = self.xml_and_assets()
+        return mujoco.MjModel.from_xml_string(xml, edit_assets(assets) if edit_assets else assets)
+
+    def common_assets(self) -> dict:
+        """dm_control's common assets (materials, skybox, visual), which the colour settings edit."""
+        return self.xml_and_assets()[1]
 
     def adjust_model(self, model: mujoco.MjModel) -> None:
         """Model edits that dm_control's `initialize_episode` makes (the same every episode)."""

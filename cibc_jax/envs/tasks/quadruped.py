@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from mujoco import mjx
 
@@ -50,10 +49,9 @@ class Quadruped(Task):
         self.name = name
         self.speed = _SPEEDS[name]
 
-    def load_model(self) -> mujoco.MjModel:
+    def xml_and_assets(self):
         from dm_control.suite import common, quadruped
-        xml = quadruped.make_model(floor_size=_TIME_LIMIT * self.speed)
-        return mujoco.MjModel.from_xml_string(xml, common.ASSETS)
+        return quadruped.make_model(floor_size=_TIME_LIMIT * self.speed), dict(common.ASSETS)
 
     def bind(self, sim):
         super().bind(sim)
