@@ -37,7 +37,8 @@ def band_label(seeds: int) -> str:
 
 def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None = None, title: str = "",
               references: dict[str, float] | None = None, bands: dict | None = None) -> list[str]:
-    """Overlay the eval curves (mean and 95% CI over seeds) of several runs, with dashed horizontal
+    """Overlay the eval curves (mean and 95% CI over seeds) of several runs (each colour shift a run
+    evaluated under, `eval_return_color_<set>`, dashed in the run's colour), with dashed horizontal
     `references` (label -> return, e.g. a random policy) and grey reference `bands` (label ->
     (frames, mean, half-width), e.g. a published curve); returns the runs left out because they
     have no evaluation yet. The x axis ends at the runs' last frame where they have any."""
@@ -53,21 +54,28 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
                         color="gray", alpha=0.18, linewidth=0)
         ax.plot(frames, mean, color="gray", linestyle=":", linewidth=1.2, label=label)
     for i, run in enumerate(run_dirs):
-        frames, returns = rd.eval_curve(run)
-        if len(frames) == 0:
-            skipped.append(run)
-            continue
-        mean, ci = mean_and_ci(returns)
         label = labels[i] if labels else os.path.basename(os.path.normpath(run))
-        low, high = np.clip(mean - ci, *RETURN_RANGE), np.clip(mean + ci, *RETURN_RANGE)  # returns cannot leave it
-        n = returns.shape[1]
-        line, = ax.plot(frames, mean, label=f"{label} ({n} seed{'s' if n != 1 else ''})",
-                        marker="o" if len(frames) == 1 else None)
-        if len(frames) == 1:  # one evaluation: a marker, and the interval as an error bar
-            ax.errorbar(frames, mean, yerr=[mean - low, high - mean], color=line.get_color(), capsize=3)
-        ax.fill_between(frames, low, high, alpha=0.25, color=line.get_color())
-        seed_counts.add(n)
-        last = max(last, float(np.max(frames)))
+        colour = None
+        for key in rd.eval_keys(run):   # the default colours' curve, then each colour shift's, dashed
+            frames, returns = rd.eval_curve(run, key)
+            if len(frames) == 0:
+                if key == rd.EVAL_RETURN:
+                    skipped.append(run)
+                    break
+                continue
+            mean, ci = mean_and_ci(returns)
+            low, high = np.clip(mean - ci, *RETURN_RANGE), np.clip(mean + ci, *RETURN_RANGE)  # returns cannot leave it
+            n = returns.shape[1]
+            shift = key[len(rd.SHIFTED_RETURN):] if key != rd.EVAL_RETURN else None
+            name = f"{label}{f', DMC-GB color_{shift}' if shift else ''} ({n} seed{'s' if n != 1 else ''})"
+            line, = ax.plot(frames, mean, label=name, marker="o" if len(frames) == 1 else None, color=colour,
+                            linestyle="--" if shift else "-")
+            colour = line.get_color()
+            if len(frames) == 1:  # one evaluation: a marker, and the interval as an error bar
+                ax.errorbar(frames, mean, yerr=[mean - low, high - mean], color=colour, capsize=3)
+            ax.fill_between(frames, low, high, alpha=0.12 if shift else 0.25, color=colour)
+            seed_counts.add(n)
+            last = max(last, float(np.max(frames)))
     if bands and last:  # a published band runs to 1M frames; show it over the runs' span (and a bit)
         ax.set_xlim(0, last * 1.05)
     for label, value in (references or {}).items():

@@ -37,17 +37,18 @@ class Evals(struct.PyTreeNode):
     restarting: jax.Array   # (S, K) its envs restart at the next step
     ended: jax.Array        # (S, K, E) the env's episode has ended
     returns: jax.Array      # (S, K, E) return of the env's episode so far
-    results: jax.Array      # (S, n_evals) mean return of each evaluation
+    results: jax.Array      # (S, n_evals) mean return of each evaluation (dm_control's colours)
     done: jax.Array         # (S, n_evals) that evaluation has finished
     video: jax.Array        # (S, T + 1, H, W, 3) frames of the newest cohort's first episode
     video_index: jax.Array  # (S,) the evaluation the video shows, -1 = none yet
+    shifted: Any = None     # (S, n_evals, M) its mean return under each of the M colour shifts (`Layout.eval_colors`)
 
 
 class Carry(struct.PyTreeNode):
     """Everything a chunk reads and writes; a checkpoint is exactly this."""
     agents: Any             # agent states, seeds stacked (shared leaves unbatched)
     buffers: replay.ReplayBuffer  # (S, ...)
-    env_state: envs.State   # S * (N + K * E) envs, seed-major: each seed's N training envs, then its eval envs
+    env_state: envs.State   # S * (N + K * C) envs, seed-major: each seed's N training envs, then its eval envs
     key: jax.Array          # (S, key) advanced every iteration
     eval_key: jax.Array     # (S, key) fixed: evaluation i restarts its envs from fold_in(eval_key, i)
     iteration: jax.Array    # () training iterations done (the same for every seed)
@@ -60,7 +61,7 @@ class Layout:
     """The static shape of the program: counts and the evaluation schedule, in iterations."""
     seeds: int
     num_envs: int             # N, training envs per seed
-    eval_episodes: int        # E, envs per seed and cohort
+    eval_episodes: int        # E, episodes per seed, evaluation and colour set
     cohorts: int              # K (`Schedule.cohorts`)
     eval_iterations: tuple    # iteration after which each evaluation starts (sorted; 0: before training)
     episode_steps: int        # agent steps of one episode (T)
@@ -68,10 +69,16 @@ class Layout:
     init_steps: int
     batch_size: int
     seed_loop: str
+    eval_colors: tuple = ()   # DMC-GB colour sets evaluated beside the default colours (M of them)
+
+    @property
+    def cohort_envs(self) -> int:
+        """C = E (1 + M): a cohort's envs, the default colours' E first, then E per colour shift."""
+        return self.eval_episodes * (1 + len(self.eval_colors))
 
     @property
     def envs_per_seed(self) -> int:
-        return self.num_envs + self.cohorts * self.eval_episodes
+        return self.num_envs + self.cohorts * self.cohort_envs
 
     def for_seeds(self, seeds_here: int) -> "Layout":
         return dataclasses.replace(self, seeds=seeds_here)
@@ -150,7 +157,7 @@ def fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed
     batched = envs.VmapAutoReset(env, n_seeds * per_seed_envs)
     env_keys = jax.vmap(lambda k: jax.random.split(k, per_seed_envs))(per_seed[:, 1]).reshape(
         (n_seeds * per_seed_envs,) + root.shape)
-    env_state = jax.jit(batched.reset_from_keys)(env_keys)
+    env_state = jax.jit(batched.reset_from_keys)(env_keys, color_sets(layout, env))
     buffer = replay.init(replay_capacity, n_train, env.observation_shape[:2] + (3,), env.action_size,
                          env.frame_stack, env.max_agent_steps)
     obs = env_state.obs.reshape((n_seeds, per_seed_envs) + env.observation_shape)
@@ -160,14 +167,16 @@ def fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed
     # The batch `update` will see: the replay sampler's output, shapes only.
     batch = jax.eval_shape(lambda b, k: sample_batch(agent, b, k, layout.batch_size), buffer, root)
     names = metric_shapes(agent, agents, batch, root)
-    n_cohorts, n_eval, n_evals = layout.cohorts, layout.eval_episodes, len(layout.eval_iterations)
+    n_cohorts, n_eval, n_evals = layout.cohorts, layout.cohort_envs, len(layout.eval_iterations)
     evals = Evals(policy=jax.tree.map(lambda x: jnp.repeat(x[:, None], n_cohorts, axis=1),
                                       policies(agent, agents, n_seeds)),
                   index=jnp.full((n_seeds, n_cohorts), -1, jnp.int32), restarting=jnp.zeros((n_seeds, n_cohorts), bool),
                   ended=jnp.ones((n_seeds, n_cohorts, n_eval), bool), returns=jnp.zeros((n_seeds, n_cohorts, n_eval)),
                   results=jnp.full((n_seeds, n_evals), jnp.nan, jnp.float32), done=jnp.zeros((n_seeds, n_evals), bool),
                   video=jnp.zeros((n_seeds, layout.episode_steps + 1) + frames, jnp.uint8),
-                  video_index=jnp.full((n_seeds,), -1, jnp.int32))
+                  video_index=jnp.full((n_seeds,), -1, jnp.int32),
+                  shifted=jnp.full((n_seeds, n_evals, len(layout.eval_colors)), jnp.nan, jnp.float32)
+                  if layout.eval_colors else None)
     if layout.eval_iterations and layout.eval_iterations[0] == 0:  # evaluation 0 runs the initial policy
         evals, rng = start_evaluation(layout, evals, env_state.info["rng"], policies(agent, agents, n_seeds),
                                       jnp.int32(0), per_seed[:, 3])
@@ -176,15 +185,32 @@ def fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed
                  iteration=jnp.zeros((), jnp.int32), stats=_empty_stats(names, n_seeds), evals=evals)
 
 
+def color_sets(layout: Layout, env: envs.Env):
+    """Each env's colour rows (start, count), seed-major as the env axis: the training envs and each
+    cohort's first E envs draw the default colours, its next E each colour shift's settings in turn
+    (None without colour shifts: the env has no palette)."""
+    if not layout.eval_colors:
+        return None
+    ranges = env.color_ranges
+    cohort = [ranges["default"]] * layout.eval_episodes + [ranges[c] for c in layout.eval_colors
+                                                             for _ in range(layout.eval_episodes)]
+    per_seed = [ranges["default"]] * layout.num_envs + cohort * layout.cohorts
+    return jnp.asarray(per_seed * layout.seeds, jnp.int32)
+
+
 def start_evaluation(layout: Layout, evals: Evals, env_rng: jax.Array, frozen, position: jax.Array, eval_key):
     """Evaluation `position` starts: `frozen` (every seed's policy_params) goes into cohort slot
-    `position % K`, whose envs restart at the next step from keys fixed by the evaluation's index."""
+    `position % K`, whose envs restart at the next step from keys fixed by the evaluation's index.
+    Every colour set's E envs get the same E keys: the shifted episodes start where the default
+    ones do (their colours are drawn from the key apart from the physics), a paired comparison."""
     n_seeds, n_train, n_eval = layout.seeds, layout.num_envs, layout.eval_episodes
     slot = position % layout.cohorts
     policy = jax.tree.map(lambda store, x: store.at[:, slot].set(x), evals.policy, frozen)
     rngs = jax.vmap(lambda kk: jax.random.split(jax.random.fold_in(kk, position), n_eval))(eval_key)
+    rngs = jnp.tile(rngs, (1, 1 + len(layout.eval_colors)) + (1,) * (rngs.ndim - 2))
     rng_by_seed = env_rng.reshape((n_seeds, layout.envs_per_seed) + env_rng.shape[1:])
-    rng_by_seed = jax.lax.dynamic_update_slice_in_dim(rng_by_seed, rngs, n_train + slot * n_eval, axis=1)
+    rng_by_seed = jax.lax.dynamic_update_slice_in_dim(rng_by_seed, rngs, n_train + slot * layout.cohort_envs,
+                                                      axis=1)
     evals = evals.replace(
         policy=policy, index=evals.index.at[:, slot].set(position),
         restarting=evals.restarting.at[:, slot].set(True),

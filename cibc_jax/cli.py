@@ -72,6 +72,10 @@ def _add_fields(group, klass, skip=(), shared_with: dict | None = None) -> None:
             kwargs["help"] = f"one of: {', '.join(TASKS)} (default: {default})"
         elif field.name == "style_alpha":
             kwargs["type"] = _style_alpha
+        elif field.name == "eval_colors":
+            from cibc_jax.envs.colors import NAMES
+            kwargs.update(action="append", choices=NAMES, metavar="SET",
+                          help=f"{field.metadata['help']}; repeatable: one of {', '.join(NAMES)} (default: none)")
         elif typing.get_origin(hint) is typing.Literal:
             kwargs["choices"] = typing.get_args(hint)
         elif isinstance(default, bool):

@@ -252,6 +252,8 @@ class TrainConfig:
     action_repeat: int = _f(0, "agent step = this many control steps; 0: the task's default")
     seed: int = _f(0, "base PRNG seed")
     seed_loop: Literal["map", "vmap"] = _f("map", "how one device runs its seeds: 'map' (one after another) or 'vmap'")
+    eval_colors: tuple[str, ...] = _f((), "DMC-GB colour sets ('easy', 'hard') whose evaluation episodes run beside "
+                                          "the default ones, in the same program")
     agent: SACConfig = dataclasses.field(default_factory=SACConfig)  # the base agent's config (any in AGENT_CONFIGS)
     cibc: CIBCConfig | None = dataclasses.field(default_factory=CIBCConfig)  # None: the base agent alone
 
@@ -272,6 +274,13 @@ class TrainConfig:
                         else f"the encoder's 3x3 convs need it")
                 raise ConfigError(f"{name} must be >= {smallest} ({need}), got {getattr(self, name)}")
         _literal_choices(self)
+        from cibc_jax.envs.colors import NAMES as COLOR_SETS
+        object.__setattr__(self, "eval_colors", tuple(self.eval_colors))   # config.json holds a list
+        for name in self.eval_colors:
+            if name not in COLOR_SETS:
+                raise ConfigError(f"eval_colors: unknown colour set {name!r}; expected {' or '.join(COLOR_SETS)}")
+        if len(set(self.eval_colors)) != len(self.eval_colors):
+            raise ConfigError(f"eval_colors names a colour set twice: {list(self.eval_colors)}")
         agent_name(self.agent)
         if self.cibc is not None and not isinstance(self.cibc, CIBCConfig):
             raise ConfigError(f"cibc must be a CIBCConfig or None, got {type(self.cibc).__name__}")
@@ -293,9 +302,15 @@ class TrainConfig:
         from cibc_jax.envs.tasks import REGISTRY
         return REGISTRY[self.task]().action_repeat
 
-    def env_kwargs(self) -> dict:
-        return dict(height=self.height, width=self.width, frame_stack=self.frame_stack,
-                    action_repeat=self.resolved_action_repeat)
+    def env_kwargs(self, training: bool = True) -> dict:
+        """`envs.make`'s keywords for this run's envs. The training program's (`training`) have, with
+        `eval_colors`, a palette of the default colours and each set (the training envs draw only
+        the default row); otherwise (evaluation from a checkpoint) dm_control's own colours."""
+        kwargs = dict(height=self.height, width=self.width, frame_stack=self.frame_stack,
+                      action_repeat=self.resolved_action_repeat)
+        if self.eval_colors and training:
+            kwargs["colors"] = ("default", *self.eval_colors)
+        return kwargs
 
     @property
     def agent_name(self) -> str:
@@ -341,6 +356,10 @@ def differences(a, b, prefix: str = "") -> list[str]:
     out = []
     for key in sorted(set(da) | set(db)):
         va, vb = da.get(key, "<missing>"), db.get(key, "<missing>")
+        if isinstance(va, tuple):   # JSON keeps a tuple as a list
+            va = list(va)
+        if isinstance(vb, tuple):
+            vb = list(vb)
         if isinstance(va, dict) and isinstance(vb, dict):
             out += differences(va, vb, prefix + key + ".")
         elif va != vb and not (isinstance(va, float) and isinstance(vb, float) and math.isclose(va, vb)):

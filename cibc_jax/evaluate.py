@@ -4,6 +4,8 @@ Loads the newest intact checkpoint (or `--frames F`'s), reads only the agents fr
 buffer), runs `--episodes` deterministic episodes per seed with the run's task and settings, prints
 the returns and writes `RUN_DIR/eval_<frames>.json`; `--video` also writes `eval_<frames>.gif`
 (seed 0's first episode, at the task's control rate; `--video-size` renders it larger).
+`--colors easy|hard` runs the episodes under DMC-GB's colour shifts (one of the set's 100 settings
+drawn per episode) and names its files `eval_<frames>_color_<set>.*`.
 """
 from __future__ import annotations
 
@@ -29,11 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", action="store_true", help="write eval_<frames>.gif: seed 0's first episode")
     p.add_argument("--video-size", type=int, default=None,
                    help="the video's height and width in pixels (default: the run's image size)")
+    from cibc_jax.envs.colors import NAMES
+    p.add_argument("--colors", choices=NAMES, default=None, metavar="SET",
+                   help=f"evaluate under DMC-GB's colour shifts: {' or '.join(NAMES)} (default: dm_control's colours)")
     return p
 
 
 def evaluate(run_path: str, frames: int | None = None, episodes: int | None = None, seed: int = 0,
-             video: bool = False, video_size: int | None = None, say=print) -> dict:
+             video: bool = False, video_size: int | None = None, say=print, colors: str | None = None) -> dict:
     """Run the evaluation and write its files; returns the record written to eval_<frames>.json."""
     import jax
     import jax.numpy as jnp
@@ -62,7 +67,7 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
                                      + (", ".join(str(f) for f in sorted(available)) or "none"))
         iteration = available[frames]
     agent = make_agent(cfg)
-    env = envs.make(cfg.task, **cfg.env_kwargs())
+    env = envs.make(cfg.task, **env_kwargs(cfg, colors))
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
     template = jax.eval_shape(lambda k: seeds.init_seeds(agent, k, env.observation_shape, env.action_size), keys)
     template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template)
@@ -71,32 +76,40 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
     at_frames = schedule.frames(iteration)
     n = int(episodes or cfg.eval_episodes)
 
-    rollout = episodes_program(cfg, agent, env, n)
+    rollout = episodes_program(cfg, agent, env, n, colors)
     started = time.perf_counter()
     reset_keys = jax.vmap(lambda s: jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), s), n))(
         jnp.arange(cfg.seeds))
     total, first_episode = rollout(loop.policies(agent, jax.tree.map(jnp.asarray, agents), cfg.seeds), reset_keys)
     returns = [[float(x) for x in row] for row in np.asarray(total)]
-    video_frames = np.asarray(video_program(cfg, env, video_size)(first_episode)) if video else None
+    video_frames = np.asarray(video_program(cfg, env, video_size, colors)(*first_episode)) if video else None
     record = {"run": os.path.abspath(run.path), "task": cfg.task, "frames": int(at_frames), "iteration": int(iteration),
-              "episodes": n, "seed": int(seed), "returns": returns,
+              "episodes": n, "seed": int(seed), "colors": colors or "default", "returns": returns,
               "mean_per_seed": [float(np.mean(r)) for r in returns], "seconds": time.perf_counter() - started}
-    path = run.file(f"eval_{at_frames}.json")
+    stem = f"eval_{at_frames}" + (f"_color_{colors}" if colors else "")
+    path = run.file(f"{stem}.json")
     with open(path, "w") as f:
         json.dump(record, f, indent=1)
     record["written"] = [path]
     if video:
-        gif = run.file(f"eval_{at_frames}.gif")
+        gif = run.file(f"{stem}.gif")
         artefacts.video(gif, video_frames, env.control_timestep * env.action_repeat)
         record["written"].append(gif)
     return record
 
 
-def episodes_program(cfg, agent, env, n: int):
+def env_kwargs(cfg, colors: str | None = None) -> dict:
+    """The evaluation env's keywords: the run's settings, in dm_control's colours or under `colors`."""
+    return {**cfg.env_kwargs(training=False), **({"colors": colors} if colors else {})}
+
+
+def episodes_program(cfg, agent, env, n: int, colors: str | None = None):
     """The compiled `rollout(policies, reset_keys)`: n deterministic episodes per seed of every seed's
     `policy_params` (stacked by seed, `loop.policies`) from reset keys (S, n), acting through the
-    run's seed loop as its training program's evaluation does. Returns (returns (S, n), seed 0's
-    first episode's physics states (T + 1, ...): what `video_program` renders).
+    run's seed loop as its training program's evaluation does (`env` made with `env_kwargs(cfg,
+    colors)`: under a colour set each episode draws its setting from its reset key, as the training
+    program's shifted evaluation episodes do). Returns (returns (S, n), (seed 0's first episode's
+    physics states (T + 1, ...), its colour row or -1)): what `video_program` renders.
 
     One program with or without a video (the returns cannot depend on it), kept per process
     (programs.py): every evaluation of the same settings and episode count shares it (`evaluate`
@@ -114,6 +127,9 @@ def episodes_program(cfg, agent, env, n: int):
         def first(state):
             return jax.tree.map(lambda x: x[0, 0], state.data)
 
+        def first_color(state):
+            return state.info["color"][0, 0] if "color" in state.info else jnp.int32(-1)
+
         @jax.jit
         def rollout(policies, reset_keys):
             start = jax.vmap(jax.vmap(env.reset))(reset_keys)
@@ -129,27 +145,31 @@ def episodes_program(cfg, agent, env, n: int):
 
             (_, total, _), physics = jax.lax.scan(body, (start, jnp.zeros(shape), jnp.zeros(shape, bool)), None,
                                                   length=env.max_agent_steps)
-            return total, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first(start), physics)
+            episode = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first(start), physics)
+            return total, (episode, first_color(start))
         return rollout
 
-    key = (agent, *programs.env_key(cfg), cfg.seed_loop, n)
+    key = (agent, *programs.env_key(cfg), cfg.seed_loop, n, colors)
     return programs.cached("evaluate", key, build)
 
 
-def video_program(cfg, env, video_size: int | None = None):
-    """The compiled `frames(physics)`: the task camera's images (T + 1, H, W, 3) of physics states
-    (T + 1, ...), one frame at a time (`lax.map`: a whole episode's rays at once would not fit
-    a GPU at --video-size 256), at `video_size` pixels if given, else the run's."""
+def video_program(cfg, env, video_size: int | None = None, colors: str | None = None):
+    """The compiled `frames(physics, color)`: the task camera's images (T + 1, H, W, 3) of physics
+    states (T + 1, ...) in the episode's colour row (-1: dm_control's colours), one frame at a time
+    (`lax.map`: a whole episode's rays at once would not fit a GPU at --video-size 256), at
+    `video_size` pixels if given, else the run's."""
     import jax
 
     from cibc_jax import envs, programs
 
     def build():
-        render_env = env if not video_size else envs.make(cfg.task, **{**cfg.env_kwargs(), "height": video_size,
+        render_env = env if not video_size else envs.make(cfg.task, **{**env_kwargs(cfg, colors), "height": video_size,
                                                                         "width": video_size})
-        return jax.jit(lambda physics: jax.lax.map(render_env.render, physics))
+        if render_env.palette is None:
+            return jax.jit(lambda physics, color: jax.lax.map(render_env.render, physics))
+        return jax.jit(lambda physics, color: jax.lax.map(lambda d: render_env.render(d, color), physics))
 
-    return programs.cached("video", (*programs.env_key(cfg), video_size), build)
+    return programs.cached("video", (*programs.env_key(cfg), video_size, colors), build)
 
 
 def main(argv=None) -> int:
@@ -159,14 +179,15 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         record = evaluate(args.run, args.frames, args.episodes, args.seed, args.video, args.video_size,
-                          say=lambda m: print(m, file=sys.stderr))
+                          say=lambda m: print(m, file=sys.stderr), colors=args.colors)
     except (ConfigError, rd.RunDirError, rd.CheckpointError) as err:  # nothing to evaluate from
         print(f"error: {err}", file=sys.stderr)
         return 2
     for s, r in enumerate(record["mean_per_seed"]):
         print(f"seed {s}: mean return {r:.1f} over {record['episodes']} episodes "
               f"(min {min(record['returns'][s]):.1f}, max {max(record['returns'][s]):.1f})")
-    print(f"{record['task']} at {record['frames']} frames: wrote " + ", ".join(record["written"]))
+    shift = "" if record["colors"] == "default" else f" under DMC-GB color_{record['colors']}"
+    print(f"{record['task']} at {record['frames']} frames{shift}: wrote " + ", ".join(record["written"]))
     return 0
 
 

@@ -44,9 +44,11 @@ def extended_carry(old: loop.Carry, old_layout: loop.Layout, new_layout: loop.La
     pad = n_evals - np.shape(old.evals.results)[1]
     results = np.pad(np.asarray(old.evals.results), ((0, 0), (0, pad)), constant_values=np.nan)
     done = np.pad(np.asarray(old.evals.done), ((0, 0), (0, pad)))
+    shifted = None if old.evals.shifted is None else np.pad(np.asarray(old.evals.shifted), ((0, 0), (0, pad), (0, 0)),
+                                                             constant_values=np.nan)
     if new_layout.cohorts == old_layout.cohorts:
-        return old.replace(evals=old.evals.replace(results=results, done=done))
-    n_seeds, n_train, n_eval = old_layout.seeds, old_layout.num_envs, old_layout.eval_episodes
+        return old.replace(evals=old.evals.replace(results=results, done=done, shifted=shifted))
+    n_seeds, n_train, n_eval = old_layout.seeds, old_layout.num_envs, old_layout.cohort_envs
     k_old, k_new = old_layout.cohorts, new_layout.cohorts
     index = np.asarray(old.evals.index)
     moves = [(s, k, int(index[s, k]) % k_new) for s in range(n_seeds) for k in range(k_old) if index[s, k] >= 0]
@@ -69,6 +71,6 @@ def extended_carry(old: loop.Carry, old_layout: loop.Layout, new_layout: loop.La
 
     fields = {name: jax.tree.map(slot_leaf, getattr(fresh.evals, name), getattr(old.evals, name))
               for name in ("policy", "index", "restarting", "ended", "returns")}
-    evals = fresh.evals.replace(**fields, results=results, done=done, video=old.evals.video,
+    evals = fresh.evals.replace(**fields, results=results, done=done, shifted=shifted, video=old.evals.video,
                                 video_index=old.evals.video_index)
     return old.replace(env_state=jax.tree.map(env_leaf, fresh.env_state, old.env_state), evals=evals)

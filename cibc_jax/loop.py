@@ -67,14 +67,17 @@ def reset_groups(layout: Layout) -> list[np.ndarray]:
     seed's training envs (their episodes end together), then each evaluation cohort's envs."""
     per_seed = layout.envs_per_seed
     seed_base = per_seed * np.arange(layout.seeds)[:, None]
-    spans = [(0, layout.num_envs)] + [(layout.num_envs + k * layout.eval_episodes,
-                                       layout.num_envs + (k + 1) * layout.eval_episodes) for k in range(layout.cohorts)]
+    size = layout.cohort_envs
+    spans = [(0, layout.num_envs)] + [(layout.num_envs + k * size, layout.num_envs + (k + 1) * size)
+                                      for k in range(layout.cohorts)]
     return [(seed_base + np.arange(lo, hi)[None]).ravel() for lo, hi in spans]
 
 
 def make_chunk(agent, env: envs.Env, layout: Layout):
     """`chunk(carry, iterations, train) -> carry` for `layout.seeds` seeds (see the module docstring)."""
-    n_seeds, n_train, n_cohorts, n_eval = layout.seeds, layout.num_envs, layout.cohorts, layout.eval_episodes
+    # n_eval: a cohort's envs (E per colour set: the default colours', then each shift's).
+    n_seeds, n_train, n_cohorts, n_eval = layout.seeds, layout.num_envs, layout.cohorts, layout.cohort_envs
+    n_episodes, n_shifts = layout.eval_episodes, len(layout.eval_colors)
     per_seed_envs = layout.envs_per_seed
     batched = envs.VmapAutoReset(env, n_seeds * per_seed_envs, reset_groups(layout))
     lo, hi = env.action_spec
@@ -211,14 +214,18 @@ def make_chunk(agent, env: envs.Env, layout: Layout):
         finished = (evals.index >= 0) & jnp.all(now_ended, -1) & ~evals.restarting       # (S, K)
         seed_rows = jnp.arange(n_seeds)[:, None]
         slot_of_eval = jnp.where(finished, evals.index, len(layout.eval_iterations))  # out of range: dropped
-        results = evals.results.at[seed_rows, slot_of_eval].set(jnp.mean(returns, -1), mode="drop")
+        by_set = returns.reshape(n_seeds, n_cohorts, 1 + n_shifts, n_episodes).mean(-1)      # (S, K, 1 + M)
+        results = evals.results.at[seed_rows, slot_of_eval].set(by_set[..., 0], mode="drop")
+        shifted = None if not n_shifts else evals.shifted.at[seed_rows, slot_of_eval].set(by_set[..., 1:], mode="drop")
         done = evals.done.at[seed_rows, slot_of_eval].set(True, mode="drop")
         video = film(evals, stepped, eval_ended)
         return evals.replace(index=jnp.where(finished, -1, evals.index), restarting=jnp.zeros_like(evals.restarting),
-                             ended=now_ended, returns=returns, results=results, done=done, video=video)
+                             ended=now_ended, returns=returns, results=results, done=done, video=video,
+                             shifted=shifted)
 
     def film(evals: Evals, stepped, eval_ended):
-        """The newest cohort's first env of each seed is filmed: frame t of its episode at index t."""
+        """The newest cohort's first env of each seed (default colours) is filmed: frame t of its
+        episode at index t."""
         filmed = (evals.index >= 0) & (evals.index == evals.video_index[:, None])          # (S, K)
         env0_ended = eval_ended[..., 0] & ~evals.restarting
         record = filmed & (evals.restarting | ~evals.ended[..., 0])

@@ -59,12 +59,25 @@ def read_rows(run_dir: str, kind: str | None = None) -> list[dict]:
     return [r for r in rows if kind is None or r.get("kind") == kind]
 
 
-def eval_curve(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
-    """(frames (T,), eval returns (T, seeds)) of a run directory, ordered by frames."""
-    rows = sorted(read_rows(run_dir, "eval"), key=lambda r: r["frames"])
+EVAL_RETURN = "eval_return"
+SHIFTED_RETURN = "eval_return_color_"   # + a DMC-GB colour set: the same evaluation under that shift
+
+
+def eval_keys(run_dir: str) -> list[str]:
+    """The evaluation returns a run's rows hold: eval_return, then each colour shift's, in first-seen order."""
+    keys = [EVAL_RETURN]
+    for row in read_rows(run_dir, "eval"):
+        keys += [k for k in row if k.startswith(SHIFTED_RETURN) and k not in keys]
+    return keys
+
+
+def eval_curve(run_dir: str, key: str = EVAL_RETURN) -> tuple[np.ndarray, np.ndarray]:
+    """(frames (T,), eval returns (T, seeds)) of a run directory, ordered by frames; `key` picks a
+    colour shift's returns (`eval_return_color_hard`) instead of the default colours'."""
+    rows = sorted((r for r in read_rows(run_dir, "eval") if key in r), key=lambda r: r["frames"])
     if not rows:
         return np.zeros(0), np.zeros((0, 0))
-    returns = np.array([[np.nan if v is None else v for v in r["eval_return"]] for r in rows], float)
+    returns = np.array([[np.nan if v is None else v for v in r[key]] for r in rows], float)
     return np.array([r["frames"] for r in rows]), returns
 
 

@@ -22,7 +22,7 @@ from cibc_jax import checkpoints as ck
 from cibc_jax import rows as metric_rows
 from cibc_jax.checkpoints import CheckpointError, UnreadableCheckpoint, named  # noqa: F401 (re-exported)
 from cibc_jax.config import ConfigError, TrainConfig, differences
-from cibc_jax.rows import DROPPED, METRICS, eval_curve, read_rows  # noqa: F401 (re-exported)
+from cibc_jax.rows import DROPPED, EVAL_RETURN, METRICS, SHIFTED_RETURN, eval_curve, eval_keys, read_rows  # noqa: F401 (re-exported)
 
 CONFIG, CHECKPOINTS, LOCK = "config.json", "checkpoints", ".lock"
 CURVE, VIDEO, TRANSFER = "curve.png", "eval.gif", "transfer.png"

@@ -185,7 +185,7 @@ def _layout(cfg: TrainConfig, schedule: Schedule, env: envs.Env) -> loop.Layout:
         cohorts=schedule.cohorts(env.max_agent_steps),
         eval_iterations=schedule.eval_iterations, episode_steps=env.max_agent_steps,
         updates=schedule.updates_per_iteration, init_steps=cfg.init_steps,
-        batch_size=cfg.batch_size, seed_loop=cfg.seed_loop)
+        batch_size=cfg.batch_size, seed_loop=cfg.seed_loop, eval_colors=cfg.eval_colors)
 
 
 def _program_key(cfg: TrainConfig, agent, layout: loop.Layout, used) -> tuple:
@@ -329,12 +329,15 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
 
             new_rows = []
             done, results = (np.asarray(x) for x in _to_host((carry.evals.done, carry.evals.results)))
+            shifted = None if carry.evals.shifted is None else np.asarray(_to_host(carry.evals.shifted))
             for index in np.flatnonzero(done[0]):
                 if int(index) not in logged:
                     at = schedule.eval_iterations[int(index)]
                     new_rows.append({"kind": "eval", "eval": int(index), "iteration": at,
                                      "frames": schedule.frames(at), "logged_at": iteration,
-                                     "eval_return": _jsonable(results[:, index])})
+                                     "eval_return": _jsonable(results[:, index]),
+                                     **{f"eval_return_color_{name}": _jsonable(shifted[:, index, m])
+                                        for m, name in enumerate(cfg.eval_colors)}})
                     logged.add(int(index))
                     last_eval = float(np.nanmean(results[:, index]))
                     if events is not None and int(np.asarray(_to_host(carry.evals.video_index))[0]) == int(index):

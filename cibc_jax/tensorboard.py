@@ -37,7 +37,7 @@ class EventWriter:
             for name, value in row.items():
                 if name in SKIP:
                     continue
-                tag = "eval/return" if name == "eval_return" else f"{row['kind']}/{name}"
+                tag = ("eval/" + name[len("eval_"):] if name.startswith("eval_return") else f"{row['kind']}/{name}")
                 values = value if isinstance(value, list) else [value] * len(self.writers)
                 for writer, v in zip(self.writers, values):
                     if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v):

@@ -26,6 +26,7 @@ def summarise(run: str) -> dict:
     if not train:
         raise SystemExit(f"error: {run}/{rd.METRICS} has no train rows")
     evals = sorted(rd.read_rows(run, "eval"), key=lambda r: r["frames"])
+    shifts = [k[len(rd.SHIFTED_RETURN):] for k in rd.eval_keys(run)[1:]]
     seconds = sum(r["seconds"] for r in train)
     frames = train[-1]["frames"]
     steady = train[1:] or train
@@ -36,7 +37,10 @@ def summarise(run: str) -> dict:
                 end_to_end_fps_per_seed=frames / seconds,
                 steady_fps_per_seed=steady_frames / sum(r["seconds"] for r in steady),
                 evals=[(r["frames"], r["eval_return"]) for r in evals],
-                final_eval=evals[-1]["eval_return"] if evals else None)
+                final_eval=evals[-1]["eval_return"] if evals else None,
+                **{f"evals_color_{c}": [(r["frames"], r[rd.SHIFTED_RETURN + c]) for r in evals if rd.SHIFTED_RETURN + c in r]
+                   for c in shifts},
+                **{f"final_eval_color_{c}": evals[-1].get(rd.SHIFTED_RETURN + c) for c in shifts if evals})
 
 
 def main(argv=None) -> int:
@@ -48,8 +52,10 @@ def main(argv=None) -> int:
     print(f"{s['task']}: {s['seeds']} seeds x {s['num_envs']} envs, {s['frames_per_seed']} frames/seed "
           f"in {s['intervals']} logging intervals, {s['seconds']:.0f} s (first {s['first_interval_seconds']:.0f} s)")
     print(f"frames/s per seed: end to end {s['end_to_end_fps_per_seed']:.0f}, steady {s['steady_fps_per_seed']:.0f}")
-    for frames, ret in s["evals"]:
-        print(f"  eval @ {frames:7d}: " + " ".join("nan" if r is None else f"{r:7.1f}" for r in ret))
+    for key in ["evals"] + [k for k in s if k.startswith("evals_color_")]:
+        shift = "" if key == "evals" else f" (DMC-GB {key[len('evals_'):]})"
+        for frames, ret in s[key]:
+            print(f"  eval @ {frames:7d}: " + " ".join("nan" if r is None else f"{r:7.1f}" for r in ret) + shift)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(s, f, indent=1)
