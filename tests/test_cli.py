@@ -36,6 +36,9 @@ def test_flags_build_the_config():
     assert cfg.batch_size == TrainConfig().batch_size  # defaults live in the dataclass only
     base = cli.config_from_flags(vars(cli.build_parser().parse_args(["--no-cibc"])))
     assert base.cibc is None and base.agent == SACConfig()
+    shifted = cli.config_from_flags(vars(cli.build_parser().parse_args(["--eval-colors", "hard", "--eval-colors", "easy"])))
+    assert shifted.eval_colors == ("hard", "easy") and base.eval_colors == ()
+    assert shifted.env_kwargs()["colors"] == ("default", "hard", "easy") and "colors" not in base.env_kwargs()
 
 
 def test_new_runs_start_from_the_per_task_reference_settings():
@@ -96,6 +99,8 @@ def test_each_agent_starts_from_its_references_settings():
     (["--agent", "drqv2", "--transfer-every", "5"], "--transfer-every is a CIBC option, and CIBC is off"),
     (["--agent", "curl", "--size", "80"], "height must be >= 84"),
     (["--agent", "curl", "--size", "84", "--image-size", "90"], "height must be >= 90"),
+    (["--eval-colors", "medium"], "argument --eval-colors: invalid choice: 'medium'"),
+    (["--eval-colors", "hard", "--eval-colors", "hard"], "eval_colors names a colour set twice: ['hard', 'hard']"),
 ])
 def test_bad_input_is_one_clear_line_and_writes_nothing(argv, message, tmp_path, capsys):
     out = tmp_path / "never"

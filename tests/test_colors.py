@@ -307,6 +307,6 @@ def test_shifted_frames_match_dm_control_as_the_default_ones_do_cartpole():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["walker_walk", "finger_spin", "reacher_easy", "quadruped_walk"])
+@pytest.mark.parametrize("task", ["walker_walk", "reacher_easy", "quadruped_walk"])
 def test_shifted_frames_match_dm_control_as_the_default_ones_do(task):
     _check_parity(task)

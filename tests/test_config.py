@@ -1,5 +1,6 @@
 """Config validation: every bad value is a ConfigError naming its field."""
 import dataclasses
+import json
 
 import pytest
 
@@ -20,6 +21,7 @@ from cibc_jax.config import CIBCConfig, ConfigError, SACConfig, TrainConfig, dif
     (dict(action_repeat=7), "does not divide the 1000-step episode"),
     (dict(replay_capacity=100, batch_size=512), "replay_capacity 100 must be >= batch_size 512"),
     (dict(seed_loop="pmap"), "seed_loop must be one of"),
+    (dict(eval_colors=("medium",)), "eval_colors: unknown colour set 'medium'; expected easy or hard"),
 ])
 def test_train_config_rejects(kwargs, message):
     with pytest.raises(ConfigError, match=message):
@@ -60,6 +62,10 @@ def test_round_trip_and_differences():
         TrainConfig.from_dict({**cfg.to_dict(), "agent": {"name": "ppo"}})
     assert differences(cfg, dataclasses.replace(cfg, seeds=3)) == ["seeds: 1 != 3"]
     assert differences(cfg, cfg) == []
+    # A tuple field comes back from JSON as a list: the same config, no difference.
+    shifted = dataclasses.replace(cfg, eval_colors=("hard",))
+    written = json.loads(json.dumps(shifted.to_dict()))
+    assert TrainConfig.from_dict(written) == shifted and differences(shifted.to_dict(), written) == []
 
 
 def test_configs_written_before_the_agents_were_split_still_read():

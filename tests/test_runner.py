@@ -1,4 +1,5 @@
-"""Training end to end: artefacts, resume (also after a kill), in-loop evaluation, another agent.
+"""Training end to end: artefacts, resume (also after a kill), in-loop evaluation (also under DMC-GB's
+colour shifts), another agent.
 
 One tiny run (tests/tiny.py) is trained once per module; the other tests reuse its directory
 or its compiled program (the persistent compilation cache makes the later compiles cheap).
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cibc_jax import envs, loop, runner, seeds, timeleft
+from cibc_jax import envs, evaluate, loop, runner, seeds, timeleft
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import BatchSpec, make_agent, protocol
 from tiny import TINY, as_logged, without_timings
@@ -139,7 +140,6 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
     restarts keyed by the evaluation's index, rolled out here by `evaluate`'s program (no training
     loop) from the keys `loop.start_evaluation` gives evaluation i: fold_in(eval_key, i), split E
     ways, each split once more as the auto-reset splits an env's rng before its reset."""
-    from cibc_jax import evaluate
     out, result = full_run
     agent = make_agent(TINY)
     fresh, env, layout = _fresh_carry(TINY, agent)
@@ -258,7 +258,6 @@ def test_nan_stops_training_naming_where():
 def test_evaluate_from_a_checkpoint_reads_the_agents_and_writes_returns_and_a_video(full_run, capsys):
     """`python -m cibc_jax.evaluate RUN`: the newest checkpoint, deterministic episodes per seed, the
     same returns twice, an older checkpoint by its frames, a larger video; bad input is one line."""
-    from cibc_jax import evaluate
     out, _ = full_run
     assert evaluate.main([out, "--episodes", "2", "--video", "--video-size", "48"]) == 0
     printed = capsys.readouterr().out
@@ -326,3 +325,85 @@ def test_tensorboard_events_hold_each_seeds_scalars_and_the_pictures(full_run):
     assert len(rows) == 3
     kinds = {tag: kind for tag, _, kind in seed0}
     assert kinds["eval/episode"] == "image" and kinds["transfer"] == "image" and kinds["eval/return"] == "simple_value"
+
+
+# ---- evaluation under DMC-GB's colour shifts (`--eval-colors`): the tiny run with eval_colors=("hard",),
+# stopped after 64 iterations and resumed, against the plain tiny run above.
+CFG = dataclasses.replace(TINY, eval_colors=("hard",))
+SHIFTED = "eval_return_color_hard"
+
+
+@pytest.fixture(scope="module")
+def colour_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("colours") / "run")
+    first = runner.train(CFG, out, progress=False, stop_after_iterations=64, say=lambda _: None)
+    second = runner.train(CFG, out, resume=True, progress=False, say=lambda _: None)
+    assert not first.complete and second.complete
+    return out, first.rows + second.rows
+
+
+def test_shifted_evaluation_leaves_learning_and_the_default_evaluation_alone(full_run, colour_run):
+    """The shifted episodes only add envs (their own reset keys, their own colour rows): the training
+    envs, the updates and the default-colour returns are the plain run's, row for row, through a
+    stop and a resume."""
+    _, plain = full_run
+    _, rows = colour_run
+    assert as_logged([{k: v for k, v in r.items() if k != SHIFTED} for r in rows]) == as_logged(plain.rows)
+
+
+def test_each_evaluation_reports_the_shift_per_seed_everywhere(colour_run):
+    out, rows = colour_run
+    evals = sorted((r for r in rows if r["kind"] == "eval"), key=lambda r: r["frames"])
+    assert [r["frames"] for r in evals] == [0, 1024, 2048]
+    for r in evals:
+        assert len(r[SHIFTED]) == TINY.seeds and all(0 <= v <= 1000 for v in r[SHIFTED])
+    assert any(r[SHIFTED] != r["eval_return"] for r in evals)   # other colours, other episodes
+    # TensorBoard, run_summary and the curve carry the shifted curve beside the default one.
+    tags = _events(os.path.join(out, "tb", "seed_1"))
+    assert sorted(step for tag, step, _ in tags if tag == "eval/return_color_hard") == [0, 1024, 2048]
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "run_summary", os.path.join(os.path.dirname(__file__), "..", "experiments", "run_summary.py"))
+    summary = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(summary)
+    s = summary.summarise(out)
+    assert [f for f, _ in s["evals_color_hard"]] == [0, 1024, 2048] and s["final_eval_color_hard"] == evals[-1][SHIFTED]
+    assert rd.eval_keys(out) == ["eval_return", SHIFTED]
+    frames, returns = rd.eval_curve(out, SHIFTED)
+    np.testing.assert_array_equal(returns, [r[SHIFTED] for r in evals])
+    assert os.path.getsize(os.path.join(out, rd.CURVE)) > 0
+
+
+def test_in_loop_shifted_episodes_are_evaluates_episodes_under_the_set(colour_run):
+    """Evaluation i's shifted envs restart from the default ones' keys (fold_in(eval_key, i), split E
+    ways, split once more by the auto-reset) and draw their setting from that key: `evaluate`'s
+    program under `--colors hard` from the same keys gives the same returns."""
+    out, rows = colour_run
+    agent = make_agent(CFG)
+    env = envs.make(CFG.task, **CFG.env_kwargs())
+    layout = runner._layout(CFG, runner.make_schedule(CFG), env)
+    fresh = runner.fresh_carry(CFG, agent, env, layout, seeds.resolve_devices("all", CFG.seeds))
+    carry, _ = rd.RunDir(out).restore(fresh, CFG)
+    shifted_env = envs.make(CFG.task, **evaluate.env_kwargs(CFG, "hard"))
+    rollout = evaluate.episodes_program(CFG, agent, shifted_env, CFG.eval_episodes, "hard")
+    evals = sorted((r for r in rows if r["kind"] == "eval"), key=lambda r: r["frames"])
+    initial = loop.policies(agent, fresh.agents, CFG.seeds)
+    for index in (0, 2):
+        frozen = initial if index == 0 else jax.tree.map(lambda x: x[:, index % layout.cohorts], carry.evals.policy)
+        rng = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, index), CFG.eval_episodes))(carry.eval_key)
+        returns, _ = rollout(frozen, jax.vmap(jax.vmap(lambda r: jax.random.split(r)[1]))(rng))
+        np.testing.assert_allclose(evals[index][SHIFTED], returns.mean(1), rtol=1e-4, atol=1e-3)
+
+
+def test_evaluate_from_a_checkpoint_under_colours_names_the_shift(colour_run, capsys):
+    out, _ = colour_run
+    assert evaluate.main([out, "--colors", "hard", "--episodes", "2", "--video"]) == 0
+    printed = capsys.readouterr().out
+    assert "under DMC-GB color_hard" in printed and "eval_2048_color_hard.json" in printed
+    record = json.load(open(os.path.join(out, "eval_2048_color_hard.json")))
+    assert record["colors"] == "hard" and record["episodes"] == 2 and len(record["returns"]) == TINY.seeds
+    assert os.path.getsize(os.path.join(out, "eval_2048_color_hard.gif")) > 0
+    with pytest.raises(SystemExit) as exit_:
+        evaluate.main([out, "--colors", "medium"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and "invalid choice: 'medium'" in err
