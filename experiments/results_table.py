@@ -38,6 +38,20 @@ PUBLISHED = {
     ("walker_walk", 100_000): {"CURL": (403, 24), "SAC+AE": (394, 22)},
     ("ball_in_cup_catch", 100_000): {"CURL": (769, 43), "SAC+AE": (391, 82)},
 }
+# DMC-GB's table (Hansen & Wang 2021; nicklashansen/dmcontrol-generalization-benchmark's README at
+# ff9c0aa, MIT): mean ± std of returns under color_hard after 500k frames, action repeat 4,
+# every method trained in the default colours.
+DMCGB_SOURCE = ("DMC-GB (Hansen & Wang 2021, nicklashansen/dmcontrol-generalization-benchmark's table): mean ± std "
+                "under color_hard after 500k frames at action repeat 4, trained in the default colours")
+DMCGB_METHODS = ("CURL", "RAD", "DrQ", "PAD", "SODA", "SVEA")
+DMCGB = {
+    "walker_walk": ((445, 99), (400, 61), (520, 91), (468, 47), (697, 66), (760, 145)),
+    "walker_stand": ((662, 54), (644, 88), (770, 71), (797, 46), (930, 12), (942, 26)),
+    "cartpole_swingup": ((454, 110), (590, 53), (586, 52), (630, 63), (831, 21), (837, 23)),
+    "ball_in_cup_catch": ((231, 92), (541, 29), (365, 210), (563, 50), (892, 37), (961, 7)),
+    "finger_spin": ((691, 12), (667, 154), (776, 134), (803, 72), (901, 51), (977, 5)),
+}
+SHIFT = "eval_return_color_hard"
 VARIANTS = ("full", "no-style", "no-content", "sac base")  # the paper's Figure 4 ablation (its "SAC-AE" bar: the base alone)
 FRAMES = (100_000, 500_000)
 
@@ -117,6 +131,7 @@ class Record:
     cpu: bool
     evals: dict  # frames -> returns per seed (None where a seed has no value)
     device: str | None
+    shifted: dict = dataclasses.field(default_factory=dict)  # frames -> returns per seed under color_hard
 
 
 def find_records(root: str) -> list[Record]:
@@ -128,11 +143,14 @@ def find_records(root: str) -> list[Record]:
         if rd.CONFIG not in files or rd.METRICS not in files:
             continue
         cfg = rd.read_config_json(here)
-        evals = {r["frames"]: r["eval_return"] for r in rd.read_rows(here, "eval")}
+        eval_rows = rd.read_rows(here, "eval")
+        evals = {r["frames"]: r["eval_return"] for r in eval_rows}
+        shifted = {r["frames"]: r[SHIFT] for r in eval_rows if SHIFT in r}
         device = read_json(os.path.join(here, "run_summary.json")).get("device")
         commit = read_json(os.path.join(here, "source.json")).get("commit")   # gpu_slot.sh owed writes it
         cpu = os.path.relpath(here, root).split(os.sep)[0] == "cpu"
-        records.append(Record(here, cfg["task"], variant_of(cfg), setting_of(cfg, commit), cpu, evals, device))
+        records.append(Record(here, cfg["task"], variant_of(cfg), setting_of(cfg, commit), cpu, evals, device,
+                              shifted))
     return records
 
 
@@ -145,9 +163,29 @@ def random_policy(root: str, task: str, cpu: bool) -> dict | None:
         return json.load(f)
 
 
-def pooled(records: list[Record], frames: int) -> np.ndarray:
-    values = [v for r in records if frames in r.evals for v in r.evals[frames] if v is not None]
+def pooled(records: list[Record], frames: int, shifted: bool = False) -> np.ndarray:
+    values = [v for r in records for v in (r.shifted if shifted else r.evals).get(frames, []) if v is not None]
     return np.asarray(values, float)
+
+
+def shift_table(records: list[Record]) -> list[str]:
+    """Our returns in the default colours and under color_hard, at each of our frames, beside DMC-GB's."""
+    lines = ["| task | setting | ours | frames | default colours | color_hard | "
+             + " | ".join(f"{m} (published)" for m in DMCGB_METHODS) + " |",
+             "|---" * (6 + len(DMCGB_METHODS)) + "|"]
+    seen = set()
+    for (task, setting), by in sorted(groups(records).items()):
+        for variant, rs in sorted(by.items()):
+            for frames in sorted({f for r in rs for f in r.shifted} & set(FRAMES)):
+                theirs = [f"{m} ± {sd}" for m, sd in DMCGB.get(task, ())] or ["—"] * len(DMCGB_METHODS)
+                lines.append(f"| {task} | {setting} | {column_title(variant)} | {frames // 1000}k | "
+                             f"{cell(pooled(rs, frames))} | {cell(pooled(rs, frames, shifted=True))} | "
+                             + " | ".join(theirs) + " |")
+                seen.add(task)
+    for task, published in DMCGB.items():
+        if task not in seen:
+            lines.append(f"| {task} | — | — | — | — | — | " + " | ".join(f"{m} ± {sd}" for m, sd in published) + " |")
+    return lines
 
 
 def cell(values: np.ndarray) -> str:
@@ -245,6 +283,17 @@ def build(root: str, out: str, plots: str | None) -> str:
     else:
         lines += ["No GPU run has been recorded yet: every row below holds only the published numbers.", ""]
     lines += gpu_table(gpu, drqv2)
+    lines += ["## Under colour shift (DMC-GB color_hard)", "",
+              "Each evaluation of a run trained with `--eval-colors hard` also runs its episodes in DMC-GB's "
+              "`color_hard` colours (a setting of 100 drawn per episode: floor, body and sky), from the same "
+              "initial states as its default-colour episodes; training sees only the default colours, as for "
+              f"every method below. Ours: mean ± Student-t 95% interval over seeds, n = seeds. {DMCGB_SOURCE}. "
+              "The protocols differ: DMC-GB's numbers are after 500k frames at action repeat 4 for every "
+              "task; ours are at the frames given, with PlaNet's action repeats (walker 2, cartpole 8, the "
+              "others as in the table above). SODA and SVEA train with extra augmentation (overlays, random "
+              "convolutions); CURL, RAD, DrQ and PAD, like CIBC, do not.", ""]
+    lines += shift_table(gpu)
+    lines += [""]
     lines += ["## CPU-scale learning check", "",
               "A small set-up trained on a CPU to show that the loop learns at all (reward, termination and "
               "replay plumbing), against a uniformly random policy on the same task and settings. "

@@ -120,3 +120,18 @@ def test_records_of_different_code_are_not_pooled(tmp_path):
                             "20 env/seed, batch 512, 84px, bfloat16, code abc1234"]
     assert "110 ±" in rows["20 env/seed, batch 512, 84px, bfloat16, code 136bfcb"]
     assert "320 ± 50 (n=3)" in rows["20 env/seed, batch 512, 84px, bfloat16, code abc1234"]   # t_{.975,2}*20/sqrt 3
+
+
+def test_colour_shift_section_sits_beside_dmcgbs_table(tmp_path):
+    root = tmp_path / "results"
+    path = root / "walker_walk" / "base"
+    _record(str(path), "walker_walk", {100_000: [100.0, 120.0]}, style=False, content=False)
+    with open(path / "metrics.jsonl", "a") as f:   # the same evaluation under color_hard
+        f.write(json.dumps({"kind": "eval", "eval": 9, "frames": 100_000, "eval_return": [100.0, 120.0],
+                            "eval_return_color_hard": [60.0, 80.0]}) + "\n")
+    text = results_table.build(str(root), str(tmp_path / "RESULTS.md"), None)
+    section = text[text.index("## Under colour shift"):text.index("## CPU-scale")]
+    [row] = [line for line in section.splitlines() if line.startswith("| walker_walk")]
+    assert "| 100k |" in row and "70 ±" in row and "(n=2)" in row
+    assert "445 ± 99" in row and "760 ± 145" in row           # DMC-GB's CURL and SVEA under color_hard
+    assert any(line.startswith("| finger_spin | — |") and "977 ± 5" in line for line in section.splitlines())
