@@ -160,8 +160,8 @@ else
       seeds) SEEDS_SECONDS=$(( limit / 2 )) ;; stages) STAGES_SECONDS=$limit ;; conv) CONV_SECONDS=$limit ;;
       update) UPDATE_SECONDS=$limit ;; env) ENV_SECONDS=$limit ;;
     esac
-    ( res=$slot_res/bench; CONFIGS=${CONFIGS:-1x20 5x20:vmap:seedwise} STAGES_ARGS=${STAGES_ARGS:---no-breakdown} \
-      PROFILE=${PROFILE-} "step_$step" ) >> "$slot_res/slot.log" 2>&1
+    ( res=$slot_res/bench; CONFIGS=${CONFIGS:-5x20:vmap:seedwise 1x20} STAGES_ARGS=${STAGES_ARGS:---no-breakdown} \
+      SEEDS_FORMS=${SEEDS_FORMS:-vmap/seedwise map/xla} PROFILE=${PROFILE-} "step_$step" ) >> "$slot_res/slot.log" 2>&1
   done < <(python3 "$here/owed.py" bench "$slot_seconds" --owed "$owed")
   tried=()
   while :; do
