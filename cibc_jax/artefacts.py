@@ -35,6 +35,9 @@ def band_label(seeds: int) -> str:
     return (f"mean ± 95% CI over {seeds} seeds ({CI_METHOD})" if seeds > 1 else "1 seed (no interval)")
 
 
+BAND_COLOURS = ("gray", "tab:brown", "tab:olive")   # published references, each its own shade
+
+
 def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None = None, title: str = "",
               references: dict[str, float] | None = None, bands: dict | None = None) -> list[str]:
     """Overlay the eval curves (mean and 95% CI over seeds) of several runs (each colour shift a run
@@ -48,11 +51,12 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
 
     fig, ax = plt.subplots(figsize=(6, 4))
     skipped, seed_counts, last = [], set(), 0
-    for label, (frames, mean, half) in (bands or {}).items():
+    for k, (label, (frames, mean, half)) in enumerate((bands or {}).items()):
         frames, mean, half = (np.asarray(v, float) for v in (frames, mean, half))
+        shade = BAND_COLOURS[k % len(BAND_COLOURS)]
         ax.fill_between(frames, np.clip(mean - half, *RETURN_RANGE), np.clip(mean + half, *RETURN_RANGE),
-                        color="gray", alpha=0.18, linewidth=0)
-        ax.plot(frames, mean, color="gray", linestyle=":", linewidth=1.2, label=label)
+                        color=shade, alpha=0.18, linewidth=0)
+        ax.plot(frames, mean, color=shade, linestyle=":", linewidth=1.2, label=label)
     for i, run in enumerate(run_dirs):
         label = labels[i] if labels else os.path.basename(os.path.normpath(run))
         colour = None
@@ -86,8 +90,10 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
     ax.set_ylabel("eval return")
     band = band_label(seed_counts.pop()) if len(seed_counts) == 1 else f"mean ± 95% CI over seeds ({CI_METHOD})"
     ax.set_title(f"{title}\n{band}" if title else band, fontsize=9)
-    if ax.lines:
-        ax.legend(loc="best", fontsize=8)
+    if ax.lines:  # below the axes, so that the curves stay visible however many there are
+        entries = len(ax.get_legend_handles_labels()[1])
+        fig.set_size_inches(6, 4 + 0.17 * entries)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=7, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

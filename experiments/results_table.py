@@ -38,6 +38,34 @@ PUBLISHED = {
     ("walker_walk", 100_000): {"CURL": (403, 24), "SAC+AE": (394, 22)},
     ("ball_in_cup_catch", 100_000): {"CURL": (769, 43), "SAC+AE": (391, 82)},
 }
+# DreamerV2's own per-seed scores (danijar/dreamerv2 `scores/dmc-vision-dreamerv2.json`, MIT;
+# results/published/dreamerv2/README.md): 5 seeds, an evaluation every 30k env frames, 64x64 images.
+DREAMER_FILE = os.path.join("published", "dreamerv2", "dmc-vision-dreamerv2.json")
+DREAMER_NAMES = {"cup_catch": "ball_in_cup_catch"}
+DREAMER_SOURCE = ("DreamerV2 (Hafner et al. 2021, danijar/dreamerv2's published per-seed scores, 64x64 images): each "
+                  "seed's return linearly interpolated between its 30k-frame evaluations (90k and 120k for 100k; 480k "
+                  "and 510k for 500k), then the same Student-t 95% interval over its seeds, n = its seeds")
+# MR.Q (Fujimoto et al. 2025, "Towards General-Purpose Model-Free Reinforcement Learning", ICLR 2025),
+# facebookresearch/MRQ at 8a44a7d, results/dmc-visual_results.txt (CC BY-NC 4.0: cited, not copied): mean ±
+# Student-t 95% half-width over its 10 seeds at 100k and 500k frames (50k and 250k agent steps, action repeat 2).
+MRQ_SOURCE = ("MR.Q (Fujimoto et al. 2025, ICLR; facebookresearch/MRQ's published per-seed results, CC BY-NC 4.0, "
+              "cited): mean ± Student-t 95% interval over its 10 seeds, 84x84 images, action repeat 2")
+MRQ = {
+    "ball_in_cup_catch": ((194, 90), (897, 160)), "cartpole_balance": ((986, 8), (997, 2)),
+    "cartpole_balance_sparse": ((931, 109), (1000, 0)), "cartpole_swingup": ((477, 121), (845, 26)),
+    "cartpole_swingup_sparse": ((0, 0), (752, 36)), "cheetah_run": ((254, 31), (671, 26)),
+    "finger_spin": ((744, 177), (916, 79)), "finger_turn_easy": ((206, 106), (857, 54)),
+    "finger_turn_hard": ((155, 92), (830, 95)), "hopper_hop": ((1, 1), (166, 49)),
+    "hopper_stand": ((11, 13), (704, 222)), "pendulum_swingup": ((715, 129), (840, 20)),
+    "quadruped_run": ((136, 42), (433, 29)), "quadruped_walk": ((143, 40), (667, 107)),
+    "reacher_easy": ((449, 133), (928, 49)), "reacher_hard": ((126, 57), (883, 72)),
+    "walker_run": ((165, 15), (517, 49)), "walker_stand": ((892, 54), (976, 3)),
+    "walker_walk": ((568, 58), (953, 10)),
+}
+MRQ_N = 10
+# The paper's Figure 3 compares CIBC with DreamerV2 on six tasks it does not name; the PlaNet six here.
+FIGURE3_TASKS = ("cartpole_swingup", "reacher_easy", "cheetah_run", "finger_spin", "ball_in_cup_catch", "walker_walk")
+
 # DMC-GB's table (Hansen & Wang 2021; nicklashansen/dmcontrol-generalization-benchmark's README at
 # ff9c0aa, MIT): mean ± std of returns under color_hard after 500k frames, action repeat 4,
 # every method trained in the default colours.
@@ -77,8 +105,32 @@ def published_drqv2(root: str) -> dict:
     return curves
 
 
-def drqv2_band(curve: dict) -> tuple:
-    """(frames, mean, half-width) of a published curve, for `artefacts.plot_runs`'s bands."""
+def published_dreamerv2(root: str) -> dict:
+    """{our task: {frames: returns per seed}} of DreamerV2's scores at 100k and 500k frames (each seed
+    interpolated linearly between its neighbouring evaluations), and {our task: {frames: returns}} on its grid."""
+    path = os.path.join(root, DREAMER_FILE)
+    if not os.path.isfile(path):
+        return {}, {}
+    with open(path) as f:
+        runs = json.load(f)
+    at, grid = {}, {}
+    for run in runs:
+        if run.get("method") != "dreamerv2" or not run["task"].startswith("dmc_"):
+            continue
+        theirs = run["task"][len("dmc_"):]
+        task = DREAMER_NAMES.get(theirs, theirs)
+        xs, ys = np.asarray(run["xs"], float), np.asarray(run["ys"], float)
+        for frames in FRAMES:
+            if xs[0] <= frames <= xs[-1]:
+                at.setdefault(task, {}).setdefault(frames, []).append(float(np.interp(frames, xs, ys)))
+        for x, y in zip(xs, ys):
+            grid.setdefault(task, {}).setdefault(int(x), []).append(float(y))
+    return at, grid
+
+
+def published_band(curve: dict) -> tuple:
+    """(frames, mean, half-width) of a published curve ({frames: returns per seed}: DrQ-v2's, DreamerV2's),
+    for `artefacts.plot_runs`'s bands."""
     from cibc_jax.artefacts import mean_and_ci
 
     frames = sorted(curve)
@@ -168,6 +220,24 @@ def pooled(records: list[Record], frames: int, shifted: bool = False) -> np.ndar
     return np.asarray(values, float)
 
 
+def figure3_table(records: list[Record], dreamer: dict) -> list[str]:
+    """The paper's Figure 3: CIBC (full, on SAC) against DreamerV2, on the PlaNet six."""
+    lines = ["## The paper's Figure 3: CIBC against DreamerV2", "",
+             "The paper compares CIBC with DreamerV2 in sample efficiency on six DMC tasks that its text does not "
+             "name; here they are the PlaNet six (CURL's Table 1), an assumption. DreamerV2 as in the tables above "
+             "(its images are 64x64, ours 84x84).", "",
+             "| task | frames | CIBC full (ours) | setting | DreamerV2 (published) |", "|---|---|---|---|---|"]
+    full = [r for r in records if r.variant == "full"]
+    for task in FIGURE3_TASKS:
+        for frames in FRAMES:
+            ours = [(s, rs) for (t, s), by in groups(full).items() if t == task
+                    for v, rs in by.items() if pooled(rs, frames).size]
+            theirs = cell(np.asarray(dreamer.get(task, {}).get(frames, []), float))
+            for setting, rs in ours or [("—", [])]:
+                lines.append(f"| {task} | {frames // 1000}k | {cell(pooled(rs, frames))} | {setting} | {theirs} |")
+    return lines + [""]
+
+
 def shift_table(records: list[Record]) -> list[str]:
     """Our returns in the default colours and under color_hard, at each of our frames, beside DMC-GB's."""
     lines = ["| task | setting | ours | frames | default colours | color_hard | "
@@ -216,20 +286,30 @@ def column_title(variant: str) -> str:
         variant, f"our {variant.replace('drqv2', 'DrQ-v2').replace('curl', 'CURL').replace('+cibc', ' + CIBC')}")
 
 
-def gpu_table(records: list[Record], drqv2: dict | None = None) -> list[str]:
-    drqv2 = drqv2 or {}
+def mrq_cell(task: str, frames: int) -> str:
+    value = MRQ.get(task)
+    if value is None:
+        return "—"
+    mean, half = value[FRAMES.index(frames)]
+    return f"{mean} ± {half} (n={MRQ_N})"
+
+
+def gpu_table(records: list[Record], drqv2: dict | None = None, dreamer: dict | None = None) -> list[str]:
+    drqv2, dreamer = drqv2 or {}, dreamer or {}
     ours_columns = columns(records)
     lines = []
     for frames in FRAMES:
         lines += [f"### {frames // 1000}k frames", "",
                   "| task | setting | " + " | ".join(column_title(v) for v in ours_columns)
-                  + " | DrQ-v2 (published) | CURL (published) | SAC+AE (published) |",
-                  "|---" * (5 + len(ours_columns)) + "|"]
+                  + " | DrQ-v2 (published) | DreamerV2 (published) | MR.Q (published) | CURL (published) "
+                    "| SAC+AE (published) |",
+                  "|---" * (7 + len(ours_columns)) + "|"]
         grouped = groups(records)
         keys = sorted({(t, s) for (t, s), by in grouped.items()
                        if any(pooled(rs, frames).size for rs in by.values())}
                       | {(t, "—") for (t, f) in PUBLISHED if f == frames}
-                      | {(t, "—") for t, curve in drqv2.items() if frames in curve})
+                      | {(t, "—") for t, curve in drqv2.items() if frames in curve}
+                  | {(t, "—") for t in MRQ})
         for task, setting in keys:
             by_variant = grouped.get((task, setting), {})
             if setting == "—" and any(t == task and s != "—" for t, s in keys):
@@ -239,7 +319,9 @@ def gpu_table(records: list[Record], drqv2: dict | None = None) -> list[str]:
             theirs = [f"{m} ± {s}" if (m, s) != (None, None) else "—"
                       for m, s in (published.get(k, (None, None)) for k in ("CURL", "SAC+AE"))]
             drq = cell(np.asarray(drqv2.get(task, {}).get(frames, []), float))
-            lines.append(f"| {task} | {setting} | " + " | ".join(ours + [drq] + theirs) + " |")
+            dream = cell(np.asarray(dreamer.get(task, {}).get(frames, []), float))
+            lines.append(f"| {task} | {setting} | " + " | ".join(ours + [drq, dream, mrq_cell(task, frames)] + theirs)
+                         + " |")
         lines.append("")
     return lines
 
@@ -261,6 +343,7 @@ def build(root: str, out: str, plots: str | None) -> str:
 
     records = find_records(root)
     drqv2 = published_drqv2(root)
+    dreamer, dreamer_grid = published_dreamerv2(root)
     gpu = [r for r in records if not r.cpu]
     cpu = [r for r in records if r.cpu]
     lines = ["# Results", "",
@@ -268,13 +351,14 @@ def build(root: str, out: str, plots: str | None) -> str:
              "do not edit by hand.", "",
              "Ours: mean eval return (10 deterministic episodes per seed) at exactly the given frames, ± the "
              "half-width of a Student-t 95% confidence interval over seeds, n = seeds. Published: "
-             f"{PUBLISHED_SOURCE} — a standard deviation, not an interval. {DRQV2_SOURCE}.", ""]
+             f"{PUBLISHED_SOURCE} — a standard deviation, not an interval. {DRQV2_SOURCE}. {DREAMER_SOURCE}. "
+             f"{MRQ_SOURCE}.", ""]
     if drqv2:
         from cibc_jax import envs
         missing = sorted(set(envs.TASKS) - set(drqv2))
         lines += [f"DrQ-v2's curves cover {len(set(envs.TASKS) & set(drqv2))} of our {len(envs.TASKS)} tasks "
                   f"({'none missing' if not missing else 'missing: ' + ', '.join(missing)}; its `cup_catch` is "
-                  "our ball_in_cup_catch); each task's curve below shows them as a grey band.", ""]
+                  "our ball_in_cup_catch); each task's curve below shows them as a grey band, and DreamerV2's as a brown one.", ""]
     lines += ["## GPU runs", ""]
     if gpu:
         devices = sorted({r.device for r in gpu if r.device})
@@ -282,7 +366,8 @@ def build(root: str, out: str, plots: str | None) -> str:
             lines += [f"Devices: {', '.join(devices)}.", ""]
     else:
         lines += ["No GPU run has been recorded yet: every row below holds only the published numbers.", ""]
-    lines += gpu_table(gpu, drqv2)
+    lines += gpu_table(gpu, drqv2, dreamer)
+    lines += figure3_table(gpu, dreamer)
     lines += ["## Under colour shift (DMC-GB color_hard)", "",
               "Each evaluation of a run trained with `--eval-colors hard` also runs its episodes in DMC-GB's "
               "`color_hard` colours (a setting of 100 drawn per episode: floor, body and sky), from the same "
@@ -314,8 +399,11 @@ def build(root: str, out: str, plots: str | None) -> str:
             rnd = random_policy(root, task, cpu_scale)
             references = {"random policy": rnd["mean"]} if rnd else {}
             curve = drqv2.get(task) if not cpu_scale else None
-            bands = {f"DrQ-v2, published ({max(len(v) for v in curve.values())} seeds)": drqv2_band(curve)} \
+            bands = {f"DrQ-v2, published ({max(len(v) for v in curve.values())} seeds)": published_band(curve)} \
                 if curve else {}
+            dream = dreamer_grid.get(task) if not cpu_scale else None
+            if dream:
+                bands[f"DreamerV2, published ({max(len(v) for v in dream.values())} seeds)"] = published_band(dream)
             artefacts.plot_runs([r.path for r in rs], os.path.join(plots, name),
                                 labels=[f"{r.variant} ({r.setting})" for r in rs],
                                 title=f"{task}{' (CPU-scale)' if cpu_scale else ''}", references=references,

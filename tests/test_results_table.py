@@ -51,7 +51,10 @@ def test_table_pools_seeds_and_sits_beside_the_published_numbers(tmp_path):
     cpu = text[text.index("## CPU-scale"):]
     assert "no claim about the paper" in cpu and "750 ± " in cpu and "250 ± 20 (30 episodes)" in cpu
     assert os.path.getsize(tmp_path / "plots" / "walker_walk.png") > 0
-    assert "(n=" not in text[text.index("### 500k"):text.index("## CPU-scale")]  # no 500k record: no ours
+    at_500k = text[text.index("### 500k"):text.index("## The paper's Figure 3")]
+    [row] = [line for line in at_500k.splitlines() if line.startswith("| walker_walk")]
+    assert row.split(" | ")[2:6] == ["—"] * 4                   # no 500k record: none of ours
+    assert "953 ± 10 (n=10)" in row                               # MR.Q's, cited
 
 
 def test_variant_names_follow_the_ablation_flags():
@@ -100,7 +103,7 @@ def test_drqv2_published_curves_sit_beside_ours_with_a_t_interval(tmp_path):
     at_500k = text[text.index("### 500k"):text.index("## CPU-scale")]
     assert f"600 ± {3 * half:.0f} (n=3)" in at_500k
     assert "cover 2 of our 19 tasks" in text and "missing: ball_in_cup_catch" not in text and "missing: " in text
-    frames, mean, ci = results_table.drqv2_band(results_table.published_drqv2(str(root))["walker_walk"])
+    frames, mean, ci = results_table.published_band(results_table.published_drqv2(str(root))["walker_walk"])
     np.testing.assert_allclose(frames, [0, 100000, 500000])
     np.testing.assert_allclose(mean, [20.0, 200.0, 600.0])
     np.testing.assert_allclose(ci, [0.0, half, 3 * half], atol=1e-9)
@@ -135,3 +138,27 @@ def test_colour_shift_section_sits_beside_dmcgbs_table(tmp_path):
     assert "| 100k |" in row and "70 ±" in row and "(n=2)" in row
     assert "445 ± 99" in row and "760 ± 145" in row           # DMC-GB's CURL and SVEA under color_hard
     assert any(line.startswith("| finger_spin | — |") and "977 ± 5" in line for line in section.splitlines())
+
+
+def test_dreamerv2_is_read_by_interpolation_and_figure3_has_the_planet_six(tmp_path):
+    root = tmp_path / "results"
+    published = root / "published" / "dreamerv2"
+    published.mkdir(parents=True)
+    xs = [30_000.0 * k for k in range(1, 20)]          # 30k ... 570k
+    runs = [{"task": "dmc_walker_walk", "method": "dreamerv2", "seed": str(s),
+             "xs": xs, "ys": [x / 1000.0 + 10 * s for x in xs]} for s in range(3)]
+    runs.append({"task": "dmc_cup_catch", "method": "dreamerv2", "seed": "0", "xs": xs, "ys": [500.0] * len(xs)})
+    (published / "dmc-vision-dreamerv2.json").write_text(json.dumps(runs))
+    at, grid = results_table.published_dreamerv2(str(root))
+    # 100k lies between 90k and 120k: 100 + 10 s per seed, by linear interpolation.
+    np.testing.assert_allclose(at["walker_walk"][100_000], [100.0, 110.0, 120.0])
+    np.testing.assert_allclose(at["walker_walk"][500_000], [500.0, 510.0, 520.0])
+    assert at["ball_in_cup_catch"][100_000] == [500.0] and grid["walker_walk"][30_000] == [30.0, 40.0, 50.0]
+    text = results_table.build(str(root), str(tmp_path / "RESULTS.md"), None)
+    figure3 = text[text.index("## The paper's Figure 3"):text.index("## Under colour shift")]
+    assert "PlaNet six" in figure3
+    assert [line.split(" | ")[0][2:] for line in figure3.splitlines() if "| 100k |" in line] \
+        == list(results_table.FIGURE3_TASKS)
+    from scipy import stats
+    half = stats.t.ppf(0.975, 2) * 10.0 / np.sqrt(3)
+    assert f"110 ± {half:.0f} (n=3)" in figure3
