@@ -203,52 +203,77 @@ def fresh_carry(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, use
 
 def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
                              stop, events=None):
+    """A run's whole life, as named steps: prepare or restore the carry, compile the chunk, run chunks
+    until the end, a stop or `stop_after_iterations`, then the final artefacts."""
     for note in schedule.notes:
         say(f"note: {note}")
+    layout = _layout(cfg, schedule, env)
+    carry, checkpoint = _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say)
+    carry, compiled, reset_stats = _compile(cfg, agent, used, env, layout, carry, say)
+    host = _Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress, stop_after_iterations)
+    if stop.requested:  # during the build or the compile: nothing ran
+        return host.result(complete=False)
+    try:
+        while host.chunk(compiled, reset_stats):
+            pass
+    finally:
+        host.bar.close()
+    if host.complete():
+        _final_artefacts(cfg, agent, env, host.carry, run)
+        if events is not None and os.path.isfile(run.file(rd.TRANSFER)):
+            from PIL import Image
+            events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
+                         schedule.frames(host.iteration))
+    return host.result()
+
+
+def _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say):
+    """(the carry the run continues from, its checkpoint or None): the fresh carry, or the newest intact
+    checkpoint (a shorter run's, extended to this one's layout), its later rows set aside."""
     if not resume or not os.path.isfile(run.file(rd.CONFIG)):
         run.write_config(cfg)
-    layout = _layout(cfg, schedule, env)
-    accelerator = used[0].platform != "cpu"
-    if not accelerator:
+    if used[0].platform == "cpu":
         say("note: no accelerator found, running on CPU; this is slow (shorten the run with --frames)")
     say("building the agents, replay buffers and envs...")
     saved = run.read_config() if resume and os.path.isfile(run.file(rd.CONFIG)) else cfg
     if saved != cfg and not run.started():
         run.write_config(cfg)  # nothing to continue from: the longer run starts afresh
-    program_key = _program_key(cfg, agent, layout, used)
     carry = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, layout, used))
-    checkpoint = None
-    if run.started() and resume:
-        shorter = {}
-
-        def older(saved_dict):  # a checkpoint of the shorter run this one extends: its own shapes
-            try:
-                was = TrainConfig.from_dict(saved_dict)
-            except (ConfigError, TypeError, KeyError):
-                return None
-            if not extend.extends(was, cfg) or make_schedule(was).extension_problem(schedule):
-                return None
-            shorter["layout"] = _layout(was, make_schedule(was), env)
-            return extend.carry_shapes(agent, env, shorter["layout"], cfg.replay_capacity, cfg.seed), was
-
-        restored, iteration, read_with = run.restore_extending(carry, cfg, older, warn=say)
-        checkpoint = run.checkpoints()[-1][1]
-        if read_with != cfg:  # the longer run continues from here; its checkpoints and config say so from now on
-            carry = extend.extended_carry(restored, shorter["layout"], layout, carry)
-            checkpoint = run.save(carry, iteration, {"config": cfg.to_dict(), "frames": schedule.frames(iteration)},
-                                  cfg.keep_checkpoints)
-            run.write_config(cfg)
-            say(f"extending {run.path} from {read_with.frames} to {cfg.frames} frames")
-        else:
-            carry = restored
-        dropped = run.drop_rows_after(iteration)
-        say(f"resuming {run.path} at frame {schedule.frames(iteration)} (checkpoint {checkpoint})"
-            + (f"; {dropped} row(s) logged after it moved to {rd.DROPPED}" if dropped else ""))
-    else:
+    if not (run.started() and resume):
         if resume:
             say(f"note: {run.path} has no checkpoint yet; starting from the beginning")
         run.drop_rows_after(-1)  # rows of an attempt that never reached a checkpoint
+        return carry, None
+    shorter = {}
 
+    def older(saved_dict):  # a checkpoint of the shorter run this one extends: its own shapes
+        try:
+            was = TrainConfig.from_dict(saved_dict)
+        except (ConfigError, TypeError, KeyError):
+            return None
+        if not extend.extends(was, cfg) or make_schedule(was).extension_problem(schedule):
+            return None
+        shorter["layout"] = _layout(was, make_schedule(was), env)
+        return extend.carry_shapes(agent, env, shorter["layout"], cfg.replay_capacity, cfg.seed), was
+
+    restored, iteration, read_with = run.restore_extending(carry, cfg, older, warn=say)
+    checkpoint = run.checkpoints()[-1][1]
+    if read_with != cfg:  # the longer run continues from here; its checkpoints and config say so from now on
+        carry = extend.extended_carry(restored, shorter["layout"], layout, carry)
+        checkpoint = run.save(carry, iteration, {"config": cfg.to_dict(), "frames": schedule.frames(iteration)},
+                              cfg.keep_checkpoints)
+        run.write_config(cfg)
+        say(f"extending {run.path} from {read_with.frames} to {cfg.frames} frames")
+    else:
+        carry = restored
+    dropped = run.drop_rows_after(iteration)
+    say(f"resuming {run.path} at frame {schedule.frames(iteration)} (checkpoint {checkpoint})"
+        + (f"; {dropped} row(s) logged after it moved to {rd.DROPPED}" if dropped else ""))
+    return carry, checkpoint
+
+
+def _compile(cfg, agent, used, env, layout, carry, say):
+    """(the carry placed on the devices, the compiled chunk, the statistics reset) for this run."""
     from jax.sharding import PartitionSpec
     carry = jax.device_put(carry, seeds.seed_shardings(carry, used))
     specs = seeds.seed_specs(carry)
@@ -258,126 +283,157 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     reset_stats = jax.jit(loop.reset_stats, donate_argnums=0, out_shardings=seeds.seed_shardings(carry, used))
     say("compiling the training program...")
     t0 = time.perf_counter()
-    compiled = programs.cached("chunk", program_key + (programs.avals(carry),), lambda: stopping.in_thread(
-        lambda: chunk_fn.lower(carry, jnp.int32(1), jnp.bool_(True)).compile()))
+    compiled = programs.cached("chunk", _program_key(cfg, agent, layout, used) + (programs.avals(carry),),
+                               lambda: stopping.in_thread(
+                                   lambda: chunk_fn.lower(carry, jnp.int32(1), jnp.bool_(True)).compile()))
     say(f"compiled in {time.perf_counter() - t0:.0f} s")
+    return carry, compiled, reset_stats
 
-    iteration = int(carry.iteration)
-    start_iteration = iteration
-    if stop.requested:
-        return TrainResult(out=run.path, rows=[], stopped=stop.name, complete=False,
-                           frames=schedule.frames(iteration), checkpoint=checkpoint)
-    warm_end = -(-cfg.init_steps // cfg.num_envs) - 1  # the first iteration that updates
-    logged = {r["eval"] for r in run.read_rows("eval")}
-    device_label = f"{used[0].platform} {used[0].device_kind}" + (f" x{len(used)}" if len(used) > 1 else "")
-    rows, last_eval, estimate, size = [], None, None, 1
-    interval_start, interval_iteration, projected = time.perf_counter(), iteration, False
-    noted = []  # the lower bound said while the first iteration of updates runs
 
-    def slow_first(t0: float, at: int) -> None:
+class _Host:
+    """The host side of the chunk loop: chunk sizes by wall time, the bar and the time-left notes,
+    rows, checkpoints and stops. `chunk` runs one chunk and says whether another follows."""
+
+    def __init__(self, cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress,
+                 stop_after_iterations):
+        self.cfg, self.schedule, self.env, self.run, self.say, self.stop, self.events = (
+            cfg, schedule, env, run, say, stop, events)
+        self.carry, self.checkpoint = carry, checkpoint
+        self.accelerator = used[0].platform != "cpu"
+        self.device_label = f"{used[0].platform} {used[0].device_kind}" + (f" x{len(used)}" if len(used) > 1 else "")
+        self.iteration = self.start_iteration = int(carry.iteration)
+        self.warm_end = -(-cfg.init_steps // cfg.num_envs) - 1  # the first iteration that updates
+        self.logged = {r["eval"] for r in run.read_rows("eval")}
+        self.rows, self.last_eval, self.estimate, self.size = [], None, None, 1
+        self.interval_start, self.interval_iteration, self.projected = time.perf_counter(), self.iteration, False
+        self.noted = []  # the lower bound said while the first iteration of updates runs
+        self.bar = timeleft.Bar(schedule.frames(schedule.total_iterations), schedule.frames(self.iteration), progress)
+        self.end = schedule.total_iterations if stop_after_iterations is None else min(
+            schedule.total_iterations, self.iteration + stop_after_iterations)
+
+    def complete(self) -> bool:
+        return self.iteration == self.schedule.total_iterations and not loop.evaluations_in_flight(self.carry)
+
+    def result(self, complete: bool | None = None) -> TrainResult:
+        return TrainResult(out=self.run.path, rows=self.rows, stopped=self.stop.name,
+                           complete=self.complete() if complete is None else complete,
+                           frames=self.schedule.frames(self.iteration), checkpoint=self.checkpoint)
+
+    def chunk(self, compiled, reset_stats) -> bool:
+        """One chunk: run it, say how it went, log its rows, checkpoint where due. False: the run ends here."""
+        training = self.iteration < self.end
+        if not training and not (self.iteration == self.schedule.total_iterations
+                                 and loop.evaluations_in_flight(self.carry)):
+            return False
+        n = self._chunk_size(training)
+        t0 = time.perf_counter()
+        self.carry = compiled(self.carry, jnp.int32(n), jnp.bool_(training))
+        first_updates = training and not self.projected and self.iteration >= self.warm_end
+        stopping.wait(self.carry.iteration,
+                      on_poll=(lambda _: self._slow_first(t0, self.iteration)) if first_updates else None)
+        seconds = time.perf_counter() - t0
+        self.size, self.estimate = n, seconds / n
+        if training:
+            self._trained(n, seconds)
+        self._log_rows(training, reset_stats)
+        self._checkpoint_if_due(training)
+        return not self.stop.requested
+
+    def _chunk_size(self, training: bool) -> int:
+        """Iterations in the next chunk: never across an evaluation, checkpoint, the warm-up's end or the
+        end; about `chunk_seconds` long once timed; at most 4x the last (so a slower chunk is seen soon)."""
+        if training:
+            limit = min(self.schedule.next_stop(self.iteration), self.end)
+            if self.iteration < self.warm_end:  # updates start here: a new speed, so a new estimate
+                limit = min(limit, self.warm_end)
+            n = limit - self.iteration
+        else:  # the final evaluation still runs: step only its envs
+            n = self.env.max_agent_steps + 2
+        timed = self.size if self.estimate is None else max(1, int(self.cfg.chunk_seconds / self.estimate))
+        return max(1, min(n, timed, 4 * self.size))
+
+    def _slow_first(self, t0: float, at: int) -> None:
         """While the first iteration of updates runs past FIRST_UPDATE_NOTE_SECONDS (a slow CPU or
         large sizes), a lower bound on the time left, said once."""
         elapsed = time.perf_counter() - t0
-        if noted or elapsed < timeleft.FIRST_UPDATE_NOTE_SECONDS:
+        if self.noted or elapsed < timeleft.FIRST_UPDATE_NOTE_SECONDS:
             return
-        noted.append(elapsed)
-        say(timeleft.first_update_note(elapsed, schedule.total_iterations - at, schedule.frames(schedule.total_iterations),
-                              accelerator))
-    bar = timeleft.Bar(schedule.frames(schedule.total_iterations), schedule.frames(iteration), progress)
-    end = schedule.total_iterations if stop_after_iterations is None else min(
-        schedule.total_iterations, iteration + stop_after_iterations)
-    try:
-        while True:
-            training = iteration < end
-            if not training and not (iteration == schedule.total_iterations and loop.evaluations_in_flight(carry)):
-                break
-            if training:
-                limit = min(schedule.next_stop(iteration), end)
-                if iteration < warm_end:  # updates start here: a new speed, so a new estimate
-                    limit = min(limit, warm_end)
-                n = limit - iteration
-            else:  # the final evaluation still runs: step only its envs
-                n = env.max_agent_steps + 2
-            n = max(1, min(n, size if estimate is None else max(1, int(cfg.chunk_seconds / estimate)), 4 * size))
-            t0 = time.perf_counter()
-            carry = compiled(carry, jnp.int32(n), jnp.bool_(training))
-            first_updates = training and not projected and iteration >= warm_end
-            stopping.wait(carry.iteration, on_poll=(lambda _: slow_first(t0, iteration)) if first_updates else None)
-            seconds = time.perf_counter() - t0
-            size, estimate = n, seconds / n
-            if training:
-                iteration += n
-                if iteration == warm_end:
-                    size, estimate = 1, None
-                warming = iteration <= warm_end
-                left = None if warming or estimate is None else (schedule.total_iterations - iteration) * estimate
-                bar.update(n * schedule.frames_per_iteration, n * schedule.frames_per_iteration / seconds,
-                           last_eval, "warm-up" if warming else "train", left)
-                if warming and iteration == warm_end and not accelerator:
-                    say(f"note: warm-up done at frame {schedule.frames(iteration)}; timing the first iteration of "
-                        f"updates for a projection")
-                # The projection from the first timed chunk of updates (one iteration: the warm-up's speed says nothing).
-                if not projected and not warming and iteration > start_iteration:
-                    remaining = left
-                    say(f"note: {n * schedule.frames_per_iteration / seconds:.3g} frames/s per seed over the first "
-                        f"{n} iteration(s) with updates ({seconds:.0f} s); "
-                        f"projected {remaining / 60:.1f} more minutes to "
-                        f"{schedule.frames(schedule.total_iterations)} frames")
-                    if not accelerator and remaining > timeleft.CPU_HOURS_WARNING * 3600 and not noted:
-                        say(f"note: that is {remaining / 3600:.0f} hours on this CPU. {timeleft.CPU_SIZED_ADVICE}")
-                    projected = True
+        self.noted.append(elapsed)
+        s = self.schedule
+        self.say(timeleft.first_update_note(elapsed, s.total_iterations - at, s.frames(s.total_iterations),
+                                            self.accelerator))
 
-            new_rows = []
-            done, results = (np.asarray(x) for x in _to_host((carry.evals.done, carry.evals.results)))
-            shifted = None if carry.evals.shifted is None else np.asarray(_to_host(carry.evals.shifted))
-            for index in np.flatnonzero(done[0]):
-                if int(index) not in logged:
-                    at = schedule.eval_iterations[int(index)]
-                    new_rows.append({"kind": "eval", "eval": int(index), "iteration": at,
-                                     "frames": schedule.frames(at), "logged_at": iteration,
-                                     "eval_return": _jsonable(results[:, index]),
-                                     **{f"eval_return_color_{name}": _jsonable(shifted[:, index, m])
-                                        for m, name in enumerate(cfg.eval_colors)}})
-                    logged.add(int(index))
-                    last_eval = float(np.nanmean(results[:, index]))
-                    if events is not None and int(np.asarray(_to_host(carry.evals.video_index))[0]) == int(index):
-                        events.episode(np.asarray(_to_host(carry.evals.video))[0], schedule.frames(at))
-            if training and iteration in schedule.eval_iterations:
-                stats = _to_host(carry.stats)
-                now = time.perf_counter()
-                row = train_row(stats, iteration, schedule, now - interval_start,
-                                (iteration - interval_iteration) * schedule.frames_per_iteration)
-                row["device"] = device_label
-                check_finite(stats, checkpoint)
-                new_rows.insert(0, row)
-                carry = reset_stats(carry)
-                interval_start, interval_iteration = now, iteration
-            run.append_rows(new_rows)
-            if events is not None:
-                events.rows(new_rows)
-            rows += new_rows
-            if any(r["kind"] == "eval" for r in new_rows):
-                artefacts.learning_curve(run.path)
+    def _trained(self, n: int, seconds: float) -> None:
+        """The bar after a training chunk, the warm-up's end, and the projection from the first chunk of updates."""
+        s, per_iteration = self.schedule, self.schedule.frames_per_iteration
+        self.iteration += n
+        if self.iteration == self.warm_end:
+            self.size, self.estimate = 1, None
+        warming = self.iteration <= self.warm_end
+        left = None if warming or self.estimate is None else (s.total_iterations - self.iteration) * self.estimate
+        self.bar.update(n * per_iteration, n * per_iteration / seconds, self.last_eval,
+                        "warm-up" if warming else "train", left)
+        if warming and self.iteration == self.warm_end and not self.accelerator:
+            self.say(f"note: warm-up done at frame {s.frames(self.iteration)}; timing the first iteration of "
+                     f"updates for a projection")
+        # The projection from the first timed chunk of updates (one iteration: the warm-up's speed says nothing).
+        if not self.projected and not warming and self.iteration > self.start_iteration:
+            self.say(f"note: {n * per_iteration / seconds:.3g} frames/s per seed over the first {n} iteration(s) "
+                     f"with updates ({seconds:.0f} s); projected {left / 60:.1f} more minutes to "
+                     f"{s.frames(s.total_iterations)} frames")
+            if not self.accelerator and left > timeleft.CPU_HOURS_WARNING * 3600 and not self.noted:
+                self.say(f"note: that is {left / 3600:.0f} hours on this CPU. {timeleft.CPU_SIZED_ADVICE}")
+            self.projected = True
 
-            finished = iteration == schedule.total_iterations and not loop.evaluations_in_flight(carry)
-            due = training and iteration in schedule.checkpoint_iterations and iteration < schedule.total_iterations
-            paused = training and iteration == end < schedule.total_iterations
-            if due or stop.requested or finished or paused:
-                checkpoint = run.save(carry, iteration, {"config": cfg.to_dict(), "frames": schedule.frames(iteration)},
-                                      cfg.keep_checkpoints)
-            if stop.requested:
-                break
-    finally:
-        bar.close()
-    complete = iteration == schedule.total_iterations and not loop.evaluations_in_flight(carry)
-    if complete:
-        _final_artefacts(cfg, agent, env, carry, run)
-        if events is not None and os.path.isfile(run.file(rd.TRANSFER)):
-            from PIL import Image
-            events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
-                         schedule.frames(iteration))
-    return TrainResult(out=run.path, rows=rows, stopped=stop.name, complete=complete,
-                       frames=schedule.frames(iteration), checkpoint=checkpoint)
+    def _eval_rows(self) -> list:
+        """A row for each evaluation that finished since the last look (its returns per seed, under each
+        colour shift too); the video of the newest one to TensorBoard."""
+        carry, s, rows = self.carry, self.schedule, []
+        done, results = (np.asarray(x) for x in _to_host((carry.evals.done, carry.evals.results)))
+        shifted = None if carry.evals.shifted is None else np.asarray(_to_host(carry.evals.shifted))
+        for index in np.flatnonzero(done[0]):
+            if int(index) in self.logged:
+                continue
+            at = s.eval_iterations[int(index)]
+            rows.append({"kind": "eval", "eval": int(index), "iteration": at, "frames": s.frames(at),
+                         "logged_at": self.iteration, "eval_return": _jsonable(results[:, index]),
+                         **{f"eval_return_color_{name}": _jsonable(shifted[:, index, m])
+                            for m, name in enumerate(self.cfg.eval_colors)}})
+            self.logged.add(int(index))
+            self.last_eval = float(np.nanmean(results[:, index]))
+            if self.events is not None and int(np.asarray(_to_host(carry.evals.video_index))[0]) == int(index):
+                self.events.episode(np.asarray(_to_host(carry.evals.video))[0], s.frames(at))
+        return rows
+
+    def _log_rows(self, training: bool, reset_stats) -> None:
+        """The evaluations that finished, and at each evaluation point the interval's train row."""
+        new_rows = self._eval_rows()
+        if training and self.iteration in self.schedule.eval_iterations:
+            stats = _to_host(self.carry.stats)
+            now = time.perf_counter()
+            row = train_row(stats, self.iteration, self.schedule, now - self.interval_start,
+                            (self.iteration - self.interval_iteration) * self.schedule.frames_per_iteration)
+            row["device"] = self.device_label
+            check_finite(stats, self.checkpoint)
+            new_rows.insert(0, row)
+            self.carry = reset_stats(self.carry)
+            self.interval_start, self.interval_iteration = now, self.iteration
+        self.run.append_rows(new_rows)
+        if self.events is not None:
+            self.events.rows(new_rows)
+        self.rows += new_rows
+        if any(r["kind"] == "eval" for r in new_rows):
+            artefacts.learning_curve(self.run.path)
+
+    def _checkpoint_if_due(self, training: bool) -> None:
+        """A checkpoint on the grid, on a stop, at the end, and where `stop_after_iterations` pauses the run."""
+        s = self.schedule
+        due = training and self.iteration in s.checkpoint_iterations and self.iteration < s.total_iterations
+        paused = training and self.iteration == self.end < s.total_iterations
+        if due or self.stop.requested or self.complete() or paused:
+            self.checkpoint = self.run.save(self.carry, self.iteration,
+                                            {"config": self.cfg.to_dict(), "frames": s.frames(self.iteration)},
+                                            self.cfg.keep_checkpoints)
 
 
 def _final_artefacts(cfg: TrainConfig, agent, env, carry, run: rd.RunDir) -> None:

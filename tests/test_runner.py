@@ -65,7 +65,9 @@ def test_default_agent_metrics_are_pinned(full_run):
     assert row.keys() == pinned.keys()
     for name, value in pinned.items():
         if isinstance(value, list):
-            np.testing.assert_allclose(np.asarray(row[name], float), np.asarray(value, float), rtol=1e-4, atol=1e-6,
+            # XLA:CPU's code differs by instruction set: on an AVX-512 AMD EPYC the row differs from the
+            # pinned one by up to 7.3e-4 (q_mean), relative; an agent change moves it by percents.
+            np.testing.assert_allclose(np.asarray(row[name], float), np.asarray(value, float), rtol=2e-3, atol=1e-6,
                                        err_msg=name)
         else:
             assert row[name] == value, name
