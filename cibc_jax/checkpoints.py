@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import glob
 import io
 import json
 import logging
@@ -186,21 +187,52 @@ def _file_sums(path: str) -> dict:
 
 # ---------------------------------------------------------------------------------------- save
 
+def unfinished(directory: str) -> list[str]:
+    """Checkpoint folders a run left unfinished (killed, or out of space, while saving): ours
+    (`iter_N.tmp`, `iter_N.old`) and orbax's own temporaries (`*.orbax-checkpoint-tmp*`)."""
+    if not os.path.isdir(directory):
+        return []
+    return sorted(os.path.join(directory, n) for n in os.listdir(directory)
+                  if n.startswith(PREFIX) and (".tmp" in n or n.endswith(".old")))
+
+
+def remove_unfinished(directory: str) -> list[str]:
+    """Remove `unfinished(directory)`; returns the names removed."""
+    gone = unfinished(directory)
+    for path in gone:
+        shutil.rmtree(path, ignore_errors=True)
+    return [os.path.basename(p) for p in gone]
+
+
 def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int) -> str:
-    """Write `tree` (by name) as the checkpoint of `iteration`, atomically; keep the newest `keep`."""
+    """Write `tree` (by name) as the checkpoint of `iteration`, atomically; keep the newest `keep`.
+
+    A save that fails (a full disk, say) leaves no partial folder behind; a full disk or an
+    unwritable place is a `diskfull.WriteError` (one line: what, where, how much room), and orbax's
+    own reports of it (tracebacks of its threads, asyncio's) go nowhere."""
     import orbax.checkpoint as ocp
 
+    from cibc_jax import diskfull
+
     arrays, empty = named(tree)
-    os.makedirs(directory, exist_ok=True)
+    needed = sum(_size(x) * np.dtype(x.dtype).itemsize for x in _flat(arrays).values())
     final = os.path.join(directory, f"{PREFIX}{iteration:09d}")
     tmp = final + ".tmp"
-    if os.path.exists(tmp):
-        shutil.rmtree(tmp)
-    with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(tmp, arrays)
-    with open(os.path.join(tmp, META), "w") as f:
-        json.dump({**meta, "iteration": iteration, "empty_leaves": empty, "saved_at": time.time(),
-                   "files": _file_sums(tmp)}, f, indent=1)
+    with diskfull.writing("a checkpoint", directory, needed):   # says the room left once the debris is gone
+        try:
+            with _contained():
+                os.makedirs(directory, exist_ok=True)
+                for path in glob.glob(glob.escape(tmp) + "*"):
+                    shutil.rmtree(path)
+                with ocp.StandardCheckpointer() as ckpt:
+                    ckpt.save(tmp, arrays)
+                with open(os.path.join(tmp, META), "w") as f:
+                    json.dump({**meta, "iteration": iteration, "empty_leaves": empty, "saved_at": time.time(),
+                               "files": _file_sums(tmp)}, f, indent=1)
+        except BaseException:
+            for path in glob.glob(glob.escape(tmp) + "*"):   # ours and orbax's temporaries: nothing half-written stays
+                shutil.rmtree(path, ignore_errors=True)
+            raise
     old = None
     if os.path.exists(final):  # the same iteration again (a stop, then the end): the newer state wins
         old = f"{final}.old"

@@ -19,7 +19,8 @@ from cibc_jax import run_dir as rd
 from cibc_jax.config import AGENT_CONFIGS, CIBCConfig, ConfigError, TrainConfig, differences
 from cibc_jax.defaults import defaults_for
 
-_RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16", "list_tasks", "tensorboard", "compilation_cache")
+_RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16", "list_tasks", "tensorboard",
+              "compilation_cache", "ignore_disk_space")
 _CHOICE_FLAGS = ("agent", "cibc")
 
 
@@ -112,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--compilation-cache", metavar="DIR",
                      help="JAX's persistent compilation cache in DIR: a later run of the same program (same jax, "
                           "jaxlib and device kind; DIR may be copied to another machine) loads instead of compiling")
+    run.add_argument("--ignore-disk-space", action="store_true",
+                     help="run even where the checkpoints' estimate (the newest --keep-checkpoints and one being "
+                          "written) does not fit the free space under --out")
     run.add_argument("--tensorboard", action=argparse.BooleanOptionalAction,
                      help="TensorBoard events in RUN/tb/ beside metrics.jsonl (default: on)")
     _add_fields(p.add_argument_group("training (TrainConfig)"), TrainConfig)
@@ -197,8 +201,20 @@ def cache_key_follows_hash_seed(version: str | None = None) -> bool:
     return (major, minor) < (0, 11)
 
 
+def resume_advice(out: str, err) -> str:
+    """After a write failed mid-run: the newest intact checkpoint and the command that continues from it."""
+    fix = "free space" if err.full else "make it writable"
+    if err.what == "TensorBoard events":
+        fix += " (or pass --no-tensorboard)"
+    newest = rd.RunDir(out).checkpoints() if os.path.isdir(out) else []
+    if not newest:
+        return f"no checkpoint was written yet: {fix}, then run the same command again"
+    return (f"the newest intact checkpoint is {newest[-1][1]}: {fix}, then continue with: "
+            f"{python_command()} -m cibc_jax.train --resume {out}")
+
+
 def main(argv=None) -> int:
-    from cibc_jax import extend, runner, stopping
+    from cibc_jax import diskfull, extend, runner, stopping
 
     parser = build_parser()
     args = vars(parser.parse_args(argv))
@@ -233,9 +249,13 @@ def main(argv=None) -> int:
             out = args.get("out") or os.path.join("runs", cfg.task)
         result = runner.train(cfg, out, resume="resume" in args, progress=args.get("progress", True),
                               devices=args.get("devices", "all"), overwrite=args.get("overwrite", False),
-                              tensorboard=args.get("tensorboard", True))
+                              tensorboard=args.get("tensorboard", True),
+                              ignore_disk_space=args.get("ignore_disk_space", False))
     except (ConfigError, rd.RunDirError, rd.CheckpointError) as err:  # nothing usable to run from
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except diskfull.WriteError as err:  # a full disk or an unwritable place: what, where, and how to go on
+        print(f"error: {err}; {resume_advice(out, err)}", file=sys.stderr)
         return 2
     except runner.TrainingError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -5,7 +5,8 @@ buffer), runs `--episodes` deterministic episodes per seed with the run's task a
 the returns and writes `RUN_DIR/eval_<frames>.json`; `--video` also writes `eval_<frames>.gif`
 (seed 0's first episode, at the task's control rate; `--video-size` renders it larger).
 `--colors easy|hard` runs the episodes under DMC-GB's colour shifts (one of the set's 100 settings
-drawn per episode) and names its files `eval_<frames>_color_<set>.*`.
+drawn per episode) and names its files `eval_<frames>_color_<set>.*`. `--out DIR` writes the files
+there instead of the run directory (a run on a read-only disk, say).
 """
 from __future__ import annotations
 
@@ -32,19 +33,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video-size", type=int, default=None,
                    help="the video's height and width in pixels (default: the run's image size)")
     from cibc_jax.envs.colors import NAMES
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="write eval_<frames>.json (and the video) here (default: the run directory)")
     p.add_argument("--colors", choices=NAMES, default=None, metavar="SET",
                    help=f"evaluate under DMC-GB's colour shifts: {' or '.join(NAMES)} (default: dm_control's colours)")
     return p
 
 
 def evaluate(run_path: str, frames: int | None = None, episodes: int | None = None, seed: int = 0,
-             video: bool = False, video_size: int | None = None, say=print, colors: str | None = None) -> dict:
+             video: bool = False, video_size: int | None = None, say=print, colors: str | None = None,
+             out: str | None = None) -> dict:
     """Run the evaluation and write its files; returns the record written to eval_<frames>.json."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from cibc_jax import artefacts, envs, loop, seeds
+    from cibc_jax import artefacts, diskfull, envs, loop, seeds
     from cibc_jax import run_dir as rd
     from cibc_jax.agent import make_agent
     from cibc_jax.config import ConfigError
@@ -58,6 +62,13 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")
     if video_size is not None and video_size < 16:
         raise ConfigError(f"--video-size must be >= 16, got {video_size}")
+    target = out or run.path
+    writable = os.path.isdir(target) and os.access(target, os.W_OK) if out is None else \
+        os.access(diskfull.existing(target), os.W_OK)
+    if not writable:   # before any episode runs
+        raise ConfigError(f"cannot write the evaluation's record in {target}: " + (
+            "the run directory is read-only; pass --out DIR to write it elsewhere" if out is None
+            else "the directory is read-only; pass another --out"))
     schedule = make_schedule(cfg)
     iteration = None
     if frames is not None:
@@ -87,14 +98,17 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
               "episodes": n, "seed": int(seed), "colors": colors or "default", "returns": returns,
               "mean_per_seed": [float(np.mean(r)) for r in returns], "seconds": time.perf_counter() - started}
     stem = f"eval_{at_frames}" + (f"_color_{colors}" if colors else "")
-    path = run.file(f"{stem}.json")
-    with open(path, "w") as f:
-        json.dump(record, f, indent=1)
-    record["written"] = [path]
-    if video:
-        gif = run.file(f"{stem}.gif")
-        artefacts.video(gif, video_frames, env.control_timestep * env.action_repeat)
-        record["written"].append(gif)
+    advice = "" if out else " (--out DIR writes it elsewhere)"
+    with diskfull.writing(f"the evaluation's record{advice}", target):
+        os.makedirs(target, exist_ok=True)
+        path = os.path.join(target, f"{stem}.json")
+        with open(path, "w") as f:
+            json.dump(record, f, indent=1)
+        record["written"] = [path]
+        if video:
+            gif = os.path.join(target, f"{stem}.gif")
+            artefacts.video(gif, video_frames, env.control_timestep * env.action_repeat)
+            record["written"].append(gif)
     return record
 
 
@@ -173,14 +187,15 @@ def video_program(cfg, env, video_size: int | None = None, colors: str | None = 
 
 
 def main(argv=None) -> int:
+    from cibc_jax import diskfull
     from cibc_jax import run_dir as rd
     from cibc_jax.config import ConfigError
 
     args = build_parser().parse_args(argv)
     try:
         record = evaluate(args.run, args.frames, args.episodes, args.seed, args.video, args.video_size,
-                          say=lambda m: print(m, file=sys.stderr), colors=args.colors)
-    except (ConfigError, rd.RunDirError, rd.CheckpointError) as err:  # nothing to evaluate from
+                          say=lambda m: print(m, file=sys.stderr), colors=args.colors, out=args.out)
+    except (ConfigError, rd.RunDirError, rd.CheckpointError, diskfull.WriteError) as err:  # nothing to evaluate from
         print(f"error: {err}", file=sys.stderr)
         return 2
     for s, r in enumerate(record["mean_per_seed"]):

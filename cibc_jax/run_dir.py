@@ -19,6 +19,7 @@ import os
 from typing import Any, Iterable
 
 from cibc_jax import checkpoints as ck
+from cibc_jax import diskfull
 from cibc_jax import rows as metric_rows
 from cibc_jax.checkpoints import CheckpointError, UnreadableCheckpoint, named  # noqa: F401 (re-exported)
 from cibc_jax.config import ConfigError, TrainConfig, differences
@@ -97,7 +98,8 @@ class RunDir:
 
     # ------------------------------------------------------------------ config
     def write_config(self, cfg: TrainConfig) -> None:
-        self._write_atomic(self.file(CONFIG), json.dumps(cfg.to_dict(), indent=1) + "\n")
+        with diskfull.writing(CONFIG, self.path):
+            self._write_atomic(self.file(CONFIG), json.dumps(cfg.to_dict(), indent=1) + "\n")
 
     def read_config(self) -> TrainConfig:
         raw = read_config_json(self.path)
@@ -114,14 +116,16 @@ class RunDir:
 
     # ------------------------------------------------------------------ metric rows (`rows`)
     def append_rows(self, rows: Iterable[dict]) -> None:
-        metric_rows.append(self.path, rows)
+        with diskfull.writing(f"the metric rows ({METRICS})", self.path):
+            metric_rows.append(self.path, rows)
 
     def read_rows(self, kind: str | None = None) -> list[dict]:
         return read_rows(self.path, kind)
 
     def drop_rows_after(self, iteration: int) -> int:
         """Move rows logged after `iteration` to metrics.dropped.jsonl; returns how many moved."""
-        return metric_rows.drop_after(self.path, iteration)
+        with diskfull.writing(f"the metric rows ({METRICS}, {DROPPED})", self.path):
+            return metric_rows.drop_after(self.path, iteration)
 
     # ------------------------------------------------------------------ checkpoints (`checkpoints`)
     def checkpoints(self) -> list[tuple[int, str]]:

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cibc_jax import artefacts, envs, extend, loop, programs, replay, seeds, stopping, timeleft
+from cibc_jax import artefacts, diskfull, envs, extend, loop, programs, replay, seeds, stopping, timeleft
 from cibc_jax import tensorboard as tb
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import check_agent, make_agent
@@ -137,9 +137,31 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
     return used, run, schedule, env
 
 
+def checkpoint_room(cfg: TrainConfig, agent, env: envs.Env, run: rd.RunDir, schedule: Schedule,
+                    ignore_disk_space: bool = False) -> str:
+    """The checkpoints' estimate against the free space under the run directory, as the line a run
+    says first; ConfigError (one line, before anything is written) where the newest `keep` and one
+    being written cannot fit, unless `ignore_disk_space`. A checkpoint is the whole carry (the
+    replay buffers, mostly), from its shapes (nothing is built)."""
+    layout = _layout(cfg, schedule, env)
+    shapes = extend.carry_shapes(agent, env, layout, cfg.replay_capacity, cfg.seed)
+    each = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(shapes))
+    have = len(run.checkpoints())
+    need = each * max(0, cfg.keep_checkpoints + 1 - have)
+    free = diskfull.free_bytes(run.path)
+    line = (f"checkpoints: up to {diskfull.human(each)} each (full replay buffers), keeping {cfg.keep_checkpoints}; "
+            f"{diskfull.human(free)} free under {run.path}")
+    if need > free and not ignore_disk_space:
+        raise ConfigError(f"{line}: the checkpoints may need {diskfull.human(need)} more (the newest "
+                          f"{cfg.keep_checkpoints} and one being written); free space, lower --keep-checkpoints "
+                          f"or --replay-capacity, or pass --ignore-disk-space to run anyway")
+    return line
+
+
 def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progress: bool = True,
           devices: str | int = "all", stop_after_iterations: int | None = None, overwrite: bool = False,
-          say: Callable[[str], None] = _say, tensorboard: bool = True) -> TrainResult:
+          say: Callable[[str], None] = _say, tensorboard: bool = True,
+          ignore_disk_space: bool = False) -> TrainResult:
     """Train (or continue) the run in `out`; returns what this call logged and where it stopped.
 
     Seeds are sharded over `devices` ('all' or a count; multi-host: call
@@ -147,8 +169,10 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     `stop_after_iterations` ends the call (with a checkpoint) after that many iterations.
     `overwrite` replaces a run already in `out` (only once everything else has checked out).
     `tensorboard` also writes TensorBoard events under `out/tb/` (where tensorboardX is installed).
+    `ignore_disk_space` runs even where the checkpoints' estimate does not fit the free space.
     Raises ConfigError, RunDirError, CheckpointError or TrainingError with a one-line
-    message; nothing is written before the config, devices, memory and directory check out.
+    message; nothing is written before the config, devices, memory, disk space and directory
+    check out. A full disk or an unwritable place later is a `diskfull.WriteError` (one line).
     """
     agent = agent or make_agent(cfg)
     used, run, schedule, env = prepare(cfg, out, agent, resume, devices, overwrite)
@@ -156,6 +180,14 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
         run.lock()  # no other process may be using what is about to go
         run.unlock()
         shutil.rmtree(run.path)
+    created = not os.path.isdir(run.path)
+    run.create()   # a directory that cannot be made says so first; the room is measured where it is
+    try:
+        say(checkpoint_room(cfg, agent, env, run, schedule, ignore_disk_space))
+    except ConfigError:
+        if created:
+            shutil.rmtree(run.path, ignore_errors=True)   # refused: nothing of this run stays
+        raise
     run.lock()
     try:
         return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
@@ -167,7 +199,8 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
 def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say, tensorboard):
     events = None
     if tensorboard and tb.available():
-        events = tb.EventWriter(run.path, cfg.seeds)
+        with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb")):
+            events = tb.EventWriter(run.path, cfg.seeds)
     elif tensorboard:
         say("note: tensorboardX is not installed: no TensorBoard events (metrics.jsonl has every row)")
     try:
@@ -208,6 +241,10 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     for note in schedule.notes:
         say(f"note: {note}")
     layout = _layout(cfg, schedule, env)
+    left = ck_remove_unfinished(run)
+    if left:
+        say(f"note: removed {len(left)} unfinished checkpoint folder(s) of a save that did not end "
+            f"(a kill or a full disk): {', '.join(left)}")
     carry, checkpoint = _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say)
     carry, compiled, reset_stats = _compile(cfg, agent, used, env, layout, carry, say)
     host = _Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress, stop_after_iterations)
@@ -219,12 +256,19 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     finally:
         host.bar.close()
     if host.complete():
-        _final_artefacts(cfg, agent, env, host.carry, run)
+        with diskfull.writing(f"the final artefacts ({rd.VIDEO}, {rd.TRANSFER})", run.path):
+            _final_artefacts(cfg, agent, env, host.carry, run)
         if events is not None and os.path.isfile(run.file(rd.TRANSFER)):
             from PIL import Image
             events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
                          schedule.frames(host.iteration))
     return host.result()
+
+
+def ck_remove_unfinished(run: rd.RunDir) -> list[str]:
+    """Unfinished checkpoint folders (a save cut by a kill or a full disk) removed before anything reads them."""
+    from cibc_jax import checkpoints
+    return checkpoints.remove_unfinished(run.checkpoint_dir)
 
 
 def _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say):
@@ -420,10 +464,12 @@ class _Host:
             self.interval_start, self.interval_iteration = now, self.iteration
         self.run.append_rows(new_rows)
         if self.events is not None:
-            self.events.rows(new_rows)
+            with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb")):
+                self.events.rows(new_rows)
         self.rows += new_rows
         if any(r["kind"] == "eval" for r in new_rows):
-            artefacts.learning_curve(self.run.path)
+            with diskfull.writing(rd.CURVE, self.run.path):
+                artefacts.learning_curve(self.run.path)
 
     def _checkpoint_if_due(self, training: bool) -> None:
         """A checkpoint on the grid, on a stop, at the end, and where `stop_after_iterations` pauses the run."""

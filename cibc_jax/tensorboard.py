@@ -1,7 +1,8 @@
 """TensorBoard event files beside `metrics.jsonl` (which stays the source of truth).
 
 `RUN/tb/seed_K/` holds seed K's scalars (every numeric metric of the train rows as `train/NAME`,
-the evaluation return as `eval/return`, all at their frames), so TensorBoard overlays the seeds;
+the evaluation return as `eval/return` and under each colour shift as `eval/return_color_SET`, all
+at their frames), so TensorBoard overlays the seeds;
 `RUN/tb/seed_0/` also holds images: frames of each evaluation's first episode (`eval/episode`)
 and, at the end, the transfer picture where the agent has one. Written with tensorboardX (a
 dependency of the package; where it is missing, e.g. a bare GPU image, the run says so once and
@@ -10,6 +11,7 @@ writes no events).
 from __future__ import annotations
 
 import os
+import threading
 
 import numpy as np
 
@@ -25,13 +27,31 @@ def available() -> bool:
 
 
 class EventWriter:
-    """Per-seed `tensorboardX.SummaryWriter`s under `RUN/tb/`."""
+    """Per-seed `tensorboardX.SummaryWriter`s under `RUN/tb/`.
+
+    tensorboardX writes from its own threads; an error there (a full disk) would print a traceback
+    and stop that thread's writes. It is caught instead and raised by the next `rows` or `image`
+    call, in the caller's thread (where `diskfull.writing` turns it into one line)."""
 
     def __init__(self, run_path: str, seeds: int):
         from tensorboardX import SummaryWriter
+        self.failure = None
+        self._hook = threading.excepthook
+        threading.excepthook = self._caught
         self.writers = [SummaryWriter(os.path.join(run_path, "tb", f"seed_{s}"), flush_secs=30) for s in range(seeds)]
 
+    def _caught(self, args) -> None:
+        if type(args.thread).__module__.startswith("tensorboardX"):
+            self.failure = self.failure or args.exc_value
+        else:
+            self._hook(args)
+
+    def _raise_failure(self) -> None:
+        if self.failure is not None:
+            raise self.failure
+
     def rows(self, rows) -> None:
+        self._raise_failure()
         for row in rows:
             step = int(row["frames"])
             for name, value in row.items():
@@ -45,6 +65,7 @@ class EventWriter:
 
     def image(self, tag: str, image: np.ndarray, frames: int) -> None:
         """An (H, W, 3) uint8 image in seed 0's events."""
+        self._raise_failure()
         self.writers[0].add_image(tag, np.asarray(image), int(frames), dataformats="HWC")
 
     def episode(self, video: np.ndarray, frames: int, shown: int = 8) -> None:
@@ -54,5 +75,13 @@ class EventWriter:
         self.image("eval/episode", np.concatenate(list(video[picks]), axis=1), frames)
 
     def close(self) -> None:
-        for writer in self.writers:
-            writer.close()
+        """Close every writer; after a failure (a full disk) their last flushes fail quietly."""
+        try:
+            for writer in self.writers:
+                try:
+                    writer.close()
+                except OSError:
+                    if self.failure is None:
+                        raise
+        finally:
+            threading.excepthook = self._hook

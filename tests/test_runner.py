@@ -4,10 +4,13 @@ colour shifts), another agent.
 One tiny run (tests/tiny.py) is trained once per module; the other tests reuse its directory
 or its compiled program (the persistent compilation cache makes the later compiles cheap).
 """
+import contextlib
 import dataclasses
 import json
 import os
 import shutil
+import subprocess
+import sys
 import time
 
 import chex
@@ -20,7 +23,7 @@ from PIL import Image
 from cibc_jax import envs, evaluate, loop, runner, seeds, timeleft
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import BatchSpec, make_agent, protocol
-from tiny import TINY, as_logged, without_timings
+from tiny import TINY, TINY_FLAGS, as_logged, without_timings
 
 pytestmark = pytest.mark.slow
 
@@ -409,3 +412,65 @@ def test_evaluate_from_a_checkpoint_under_colours_names_the_shift(colour_run, ca
         evaluate.main([out, "--colors", "medium"])
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and err.count("\n") == 1 and "invalid choice: 'medium'" in err
+
+
+# ---- disk and file-system faults for real (root: a small tmpfs, a read-only mount; skipped elsewhere)
+@contextlib.contextmanager
+def _tmpfs(path, size: str):
+    os.makedirs(path, exist_ok=True)
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("mounting a tmpfs needs root (CI runs as root)")
+    try:
+        yield str(path)
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+def _cli(*args):
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "", PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "cibc_jax.train", *args], capture_output=True, text=True, env=env,
+                          timeout=900)
+
+
+def test_a_full_disk_stops_in_one_line_and_a_resume_after_freeing_space_continues_bit_for_bit(full_run, tmp_path):
+    """The tiny run on a 20 MB disk: its third checkpoint does not fit. One `error:` line (what, where,
+    the room left, the checkpoint to resume from and the command), exit 2, no traceback and no
+    asyncio noise; the intact checkpoints stay and no partial folder does. With more room (and a
+    leftover of a killed save planted), the resume says it removed the leftover in one line and
+    logs exactly the uninterrupted run's rows."""
+    _, full = full_run
+    with _tmpfs(tmp_path / "disk", "20m") as disk:
+        out = os.path.join(disk, "run")
+        first = _cli(*TINY_FLAGS, "--out", out, "--no-progress", "--ignore-disk-space")
+        errors = [line for line in first.stderr.splitlines() if line.startswith("error:")]
+        assert first.returncode == 2 and len(errors) == 1, first.stderr[-3000:]
+        assert errors[0].startswith(f"error: disk full writing a checkpoint in {out}/checkpoints (needs about ")
+        assert f"free); the newest intact checkpoint is {out}/checkpoints/iter_" in errors[0]
+        assert errors[0].endswith(f"-m cibc_jax.train --resume {out}")
+        assert "Traceback" not in first.stderr and "Exception ignored" not in first.stderr
+        assert first.stderr.splitlines()[0].startswith("checkpoints: up to 27.9 MB each")
+        kept = rd.RunDir(out).checkpoints()
+        assert kept and sorted(os.listdir(os.path.join(out, rd.CHECKPOINTS))) == [os.path.basename(p) for _, p in kept]
+        os.makedirs(os.path.join(out, rd.CHECKPOINTS, "iter_000000096.tmp.orbax-checkpoint-tmp-1"))   # a killed save
+        subprocess.run(["mount", "-o", "remount,size=300m", disk], check=True)
+        second = _cli("--resume", out, "--no-progress")
+        assert second.returncode == 0, second.stderr[-3000:]
+        assert "note: removed 1 unfinished checkpoint folder(s)" in second.stderr
+        assert "Attempted to create temporary directory" not in second.stderr and "Traceback" not in second.stderr
+        assert as_logged(rd.read_rows(out)) == as_logged(full.rows)
+
+
+def test_evaluate_on_a_read_only_run_is_one_line_and_out_writes_elsewhere(full_run, tmp_path, capsys):
+    source, _ = full_run
+    with _tmpfs(tmp_path / "ro", "100m") as mounted:
+        run = os.path.join(mounted, "run")
+        shutil.copytree(source, run, ignore=shutil.ignore_patterns("tb"))
+        subprocess.run(["mount", "-o", "remount,ro", mounted], check=True)
+        assert evaluate.main([run, "--episodes", "2"]) == 2
+        err = capsys.readouterr().err
+        assert err.strip() == (f"error: cannot write the evaluation's record in {run}: the run directory is "
+                               "read-only; pass --out DIR to write it elsewhere")
+        elsewhere = str(tmp_path / "elsewhere")
+        assert evaluate.main([run, "--episodes", "2", "--out", elsewhere]) == 0
+        assert json.load(open(os.path.join(elsewhere, "eval_2048.json")))["episodes"] == 2
