@@ -137,14 +137,13 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
     return used, run, schedule, env
 
 
-def checkpoint_room(cfg: TrainConfig, agent, env: envs.Env, run: rd.RunDir, schedule: Schedule,
+def checkpoint_room(cfg: TrainConfig, agent, env: envs.Env, run: rd.RunDir, schedule: Schedule, used,
                     ignore_disk_space: bool = False) -> str:
     """The checkpoints' estimate against the free space under the run directory, as the line a run
     says first; ConfigError (one line, before anything is written) where the newest `keep` and one
     being written cannot fit, unless `ignore_disk_space`. A checkpoint is the whole carry (the
     replay buffers, mostly), from its shapes (nothing is built)."""
-    layout = _layout(cfg, schedule, env)
-    shapes = extend.carry_shapes(agent, env, layout, cfg.replay_capacity, cfg.seed)
+    shapes = init_program(cfg, agent, env, _layout(cfg, schedule, env), used).eval_shape()
     each = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(shapes))
     have = len(run.checkpoints())
     need = each * max(0, cfg.keep_checkpoints + 1 - have)
@@ -183,7 +182,7 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     created = not os.path.isdir(run.path)
     run.create()   # a directory that cannot be made says so first; the room is measured where it is
     try:
-        say(checkpoint_room(cfg, agent, env, run, schedule, ignore_disk_space))
+        say(checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space))
     except ConfigError:
         if created:
             shutil.rmtree(run.path, ignore_errors=True)   # refused: nothing of this run stays
@@ -226,12 +225,17 @@ def _program_key(cfg: TrainConfig, agent, layout: loop.Layout, used) -> tuple:
     return (agent, *programs.env_key(cfg), layout, tuple(d.id for d in used))
 
 
+def init_program(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, used):
+    """The jitted fresh-carry program kept for this run (programs.py); its trace is shared by
+    `checkpoint_room`'s shapes and `fresh_carry`'s build (one trace, not two)."""
+    return programs.cached("init_carry", _program_key(cfg, agent, layout, used) + (cfg.replay_capacity, cfg.seed),
+                           lambda: loop.init_carry_program(agent, env, layout, cfg.replay_capacity, cfg.seed))
+
+
 def fresh_carry(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, used) -> loop.Carry:
     """The run's first carry (`loop.init_carry`), from the program kept for this run (programs.py):
     what a run starts from, and what a test compares evaluation 0 with, without compiling again."""
-    build = programs.cached("init_carry", _program_key(cfg, agent, layout, used) + (cfg.replay_capacity, cfg.seed),
-                            lambda: loop.init_carry_program(agent, env, layout, cfg.replay_capacity, cfg.seed))
-    return build()
+    return init_program(cfg, agent, env, layout, used)()
 
 
 def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,

@@ -86,12 +86,13 @@ def test_too_little_room_for_the_checkpoints_is_one_line_before_anything_is_writ
     env = envs.make(TINY.task, **TINY.env_kwargs())
     schedule = runner.make_schedule(TINY)
     monkeypatch.setattr(diskfull, "free_bytes", lambda path: 5_000_000)
+    used = runner.seeds.resolve_devices("all", TINY.seeds)
     with pytest.raises(ConfigError) as err:
-        runner.checkpoint_room(TINY, make_agent(TINY), env, run, schedule)
+        runner.checkpoint_room(TINY, make_agent(TINY), env, run, schedule, used)
     line = str(err.value)
     assert line.startswith("checkpoints: up to 27.9 MB each (full replay buffers), keeping 2; 5.0 MB free under")
     assert "may need 83.6 MB more" in line and "--ignore-disk-space" in line and "\n" not in line
-    assert runner.checkpoint_room(TINY, make_agent(TINY), env, run, schedule, ignore_disk_space=True) == \
+    assert runner.checkpoint_room(TINY, make_agent(TINY), env, run, schedule, used, ignore_disk_space=True) == \
         line.split(": the checkpoints")[0]
     assert not os.path.exists(run.path)
     args = vars(cli.build_parser().parse_args(["--ignore-disk-space"]))
