@@ -148,6 +148,26 @@ def _contained():
             lg.setLevel(level)
 
 
+def _quiet_after_failed_save() -> None:
+    """After a save failed, orbax's background writes can still report it when they are collected,
+    even at interpreter exit (asyncio's "Task exception was never retrieved", 'Exception ignored'):
+    from now on those reports of orbax's and TensorStore's go nowhere; the run ends with our line."""
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL + 1)
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        frames = []
+        tb = getattr(unraisable.exc_value, "__traceback__", None)
+        while tb is not None:
+            frames.append(tb.tb_frame.f_code.co_filename)
+            tb = tb.tb_next
+        if any(k in f for f in frames for k in ("orbax", "tensorstore", "asyncio")) or \
+                any(k in repr(unraisable.object) for k in ("orbax", "tensorstore", "coroutine")):
+            return
+        previous(unraisable)
+    sys.unraisablehook = hook
+
+
 # ---------------------------------------------------------------------------------------- listing
 
 def listing(directory: str) -> list[tuple[int, str]]:
@@ -232,6 +252,7 @@ def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int) -> st
         except BaseException:
             for path in glob.glob(glob.escape(tmp) + "*"):   # ours and orbax's temporaries: nothing half-written stays
                 shutil.rmtree(path, ignore_errors=True)
+            _quiet_after_failed_save()
             raise
     old = None
     if os.path.exists(final):  # the same iteration again (a stop, then the end): the newer state wins

@@ -50,7 +50,14 @@ def test_writing_says_what_where_and_the_room_left(monkeypatch, tmp_path):
 
 
 def test_a_save_that_fills_the_disk_leaves_no_partial_folder_and_no_noise(monkeypatch, tmp_path, capsys):
+    import logging
+    import sys
+
     import orbax.checkpoint as ocp
+    # A failed save quiets orbax's later reports for the rest of the process: only for this test here.
+    monkeypatch.setattr(sys, "unraisablehook", sys.unraisablehook)
+    asyncio_log = logging.getLogger("asyncio")
+    monkeypatch.setattr(asyncio_log, "level", asyncio_log.level)
     directory = str(tmp_path / "checkpoints")
     tree = {"w": np.arange(6.0, dtype=np.float32)}
     first = checkpoints.save(directory, tree, 32, {"frames": 512}, keep=2)
