@@ -245,7 +245,7 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     for note in schedule.notes:
         say(f"note: {note}")
     layout = _layout(cfg, schedule, env)
-    left = ck_remove_unfinished(run)
+    left = run.remove_unfinished_checkpoints()
     if left:
         say(f"note: removed {len(left)} unfinished checkpoint folder(s) of a save that did not end "
             f"(a kill or a full disk): {', '.join(left)}")
@@ -267,12 +267,6 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
             events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
                          schedule.frames(host.iteration))
     return host.result()
-
-
-def ck_remove_unfinished(run: rd.RunDir) -> list[str]:
-    """Unfinished checkpoint folders (a save cut by a kill or a full disk) removed before anything reads them."""
-    from cibc_jax import checkpoints
-    return checkpoints.remove_unfinished(run.checkpoint_dir)
 
 
 def _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say):

@@ -162,12 +162,9 @@ def default_setting(assets: dict) -> np.ndarray:
 
 def texture_pixels(model: mujoco.MjModel, name: str) -> np.ndarray | None:
     """The named texture's uint8 pixels (H, W, 3), or None where the model has none of that name."""
+    from cibc_jax.envs.render import texture_bytes
     t = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, name)
-    if t < 0:
-        return None
-    h, w, c = int(model.tex_height[t]), int(model.tex_width[t]), int(model.tex_nchannel[t])
-    adr = int(model.tex_adr[t])
-    return np.asarray(model.tex_data[adr: adr + h * w * c]).reshape(h, w, c)[..., :3]
+    return None if t < 0 else texture_bytes(model, t)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,7 +184,7 @@ class ColorProbe:
 
 
 def probe(load_model: Callable[[Callable[[dict], dict] | None], mujoco.MjModel], assets: dict) -> ColorProbe:
-    """Compile the model twice with probe colours and read which texel follows which colour.
+    """Compile the model once with probe colours and read which texel follows which colour.
     `load_model(edit)` compiles the task's model with `edit` applied to dm_control's assets."""
     default = default_setting(assets)
     grid_edit = dict(rgb1="1 0 0", rgb2="0 1 0", markrgb="0 0 1")
@@ -199,16 +196,3 @@ def probe(load_model: Callable[[Callable[[dict], dict] | None], mujoco.MjModel],
     sky = texture_pixels(model, "skybox")
     weight = None if sky is None else (sky[..., 0].astype(np.float32) / 255.0)
     return ColorProbe(roles, np.asarray([float(x) for x in mark.split()], np.float32), weight, default)
-
-
-def quantize(x):
-    """MuJoCo's texture bytes: floor(255 x) / 255 (what a compiled builtin texture holds)."""
-    import jax.numpy as jnp
-    return jnp.floor(x * 255.0) / 255.0
-
-
-def uniform_index(key, start, count):
-    """A row in [start, start + count), uniformly, from `key` (jax)."""
-    import jax
-    return start + jax.random.randint(key, (), 0, count)
-

@@ -234,7 +234,7 @@ class Env:
                 raise ValueError(f"{self.task}: color_set needs an env with a colour palette (colors=...)")
             return None
         color_set = jnp.asarray([0, self.num_colors] if color_set is None else color_set, jnp.int32)
-        row = colors_lib.uniform_index(jax.random.fold_in(key, _COLOR_STREAM), color_set[0], color_set[1])
+        row = color_set[0] + jax.random.randint(jax.random.fold_in(key, _COLOR_STREAM), (), 0, color_set[1])
         return row.astype(jnp.int32), color_set
 
     def _first_state(self, data: mjx.Data, task_state: dict, key: jax.Array, color=None) -> State:

@@ -175,12 +175,13 @@ _INTERSECT = {
 # Static scene description.
 # --------------------------------------------------------------------------------------
 
+def _material_colours(rgba, mat: int) -> bool:
+    """MuJoCo's rule: an object takes its material's rgba unless it set its own."""
+    return mat >= 0 and np.allclose(np.asarray(rgba, np.float32), _DEFAULT_GEOM_RGBA)
+
+
 def _rgba(m: mujoco.MjModel, rgba, mat: int) -> np.ndarray:
-    """MuJoCo's rule: a material's rgba wins unless the object set its own rgba."""
-    rgba = np.asarray(rgba, np.float32)
-    if mat >= 0 and np.allclose(rgba, _DEFAULT_GEOM_RGBA):
-        rgba = np.asarray(m.mat_rgba[mat], np.float32)
-    return rgba
+    return np.asarray(m.mat_rgba[mat] if _material_colours(rgba, mat) else rgba, np.float32)
 
 
 def _geom_rgba(m: mujoco.MjModel, i: int) -> np.ndarray:
@@ -202,11 +203,15 @@ def _texture_2d(m: mujoco.MjModel, mat: int) -> int:
     return tex
 
 
-def _texture_pixels(m: mujoco.MjModel, tex: int) -> np.ndarray:
+def texture_bytes(m: mujoco.MjModel, tex: int) -> np.ndarray:
+    """A texture's RGB bytes as the compiled model holds them: uint8 (H, W, 3)."""
     h, w, c = int(m.tex_height[tex]), int(m.tex_width[tex]), int(m.tex_nchannel[tex])
     adr = int(m.tex_adr[tex])
-    data = np.asarray(m.tex_data[adr: adr + h * w * c]).reshape(h, w, c)[..., :3]
-    return data.astype(np.float32) / 255.0
+    return np.asarray(m.tex_data[adr: adr + h * w * c]).reshape(h, w, c)[..., :3]
+
+
+def _texture_pixels(m: mujoco.MjModel, tex: int) -> np.ndarray:
+    return texture_bytes(m, tex).astype(np.float32) / 255.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,11 +345,10 @@ class Renderer:
         """What a colour setting changes, as arrays: the `self` objects, the grid's texel roles
         (padded to the texture table), the skybox's rgb1 weights read as `_sky` reads its colours."""
         self_mat = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "self")
-        own_rgba = lambda rgba: not np.allclose(rgba, _DEFAULT_GEOM_RGBA)  # noqa: E731  (MuJoCo's rule, `_rgba`)
-        is_self = ([self_mat >= 0 and model.geom_matid[i] == self_mat and not own_rgba(model.geom_rgba[i])
-                    for i in range(model.ngeom)]
-                   + [self_mat >= 0 and model.site_matid[i] == self_mat and not own_rgba(model.site_rgba[i])
-                      for i in range(model.nsite)])
+        is_self = ([self_mat >= 0 and model.geom_matid[i] == self_mat
+                    and _material_colours(model.geom_rgba[i], self_mat) for i in range(model.ngeom)]
+                   + [self_mat >= 0 and model.site_matid[i] == self_mat
+                      and _material_colours(model.site_rgba[i], self_mat) for i in range(model.nsite)])
         grid_tex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "grid")
         grid_k = textures.index(grid_tex) if grid_tex in textures else -1
         roles = np.zeros(self.tex_table.shape[1:3], np.int32)
