@@ -214,8 +214,9 @@ def resume_advice(out: str, err) -> str:
 
 
 def main(argv=None) -> int:
-    from cibc_jax import diskfull, extend, runner, stopping
+    from cibc_jax import diskfull, extend, runner, stopping, xla_flags
 
+    xla_flags.apply_gpu_defaults()   # before any backend starts
     parser = build_parser()
     args = vars(parser.parse_args(argv))
     if args.get("list_tasks"):

@@ -16,6 +16,13 @@ def _f(default, help: str):
     return dataclasses.field(default=default, metadata={"help": help})
 
 
+# The convs' operand shapes (cibc_jax.networks.tensor_cores); one help text for every agent's field.
+ConvLayout = Literal["auto", "plain", "pad", "s2d"]
+_CONV_LAYOUT_HELP = ("the convs' operands in tensor-core shapes, the same function: 'pad' (9 channels -> 16 with zeros), "
+                     "'s2d' (the stride-2 first conv as a 2x2 conv over 2x2 blocks, 36 -> 40 channels; others as 'pad'), "
+                     "'plain', or 'auto' (plain on the CPU, s2d on GPUs)")
+
+
 class ConfigError(ValueError):
     """A configuration value that cannot work. The message names the field and the fix."""
 
@@ -84,6 +91,7 @@ class SACConfig:
     shift_pad: int = _f(4, "random-shift padding in pixels (DrQ)")
     conv_impl: Literal["xla", "seedwise", "patches"] = _f("xla", "encoder convs: 'xla' (cuDNN on GPUs), 'seedwise' (the same convs, one plain conv per seed under --seed-loop vmap instead of a grouped conv) or 'patches' (patch extraction + matmul: vmapped seeds share one batched matmul)")
     compute_dtype: Literal["float32", "bfloat16"] = _f("float32", "dtype of convs and matmuls (params, losses and optimiser states stay float32)")
+    conv_layout: ConvLayout = _f("auto", _CONV_LAYOUT_HELP)
 
     def __post_init__(self):
         _at_least(self, 1, "num_filters", "num_conv_layers", "feature_dim", "hidden_dim",
@@ -119,6 +127,7 @@ class DrQV2Config:
     discount: float = _f(0.99, "discount gamma")
     shift_pad: int = _f(4, "random-shift padding in pixels")
     compute_dtype: Literal["float32", "bfloat16"] = _f("float32", "dtype of convs and matmuls (params, losses and optimiser states stay float32)")
+    conv_layout: ConvLayout = _f("auto", _CONV_LAYOUT_HELP)
 
     def __post_init__(self):
         _at_least(self, 1, "num_filters", "feature_dim", "hidden_dim", "std_steps", "n_step")
@@ -158,6 +167,7 @@ class CURLConfig:
     curl_update_every: int = _f(1, "updates between contrastive steps (cpc_update_freq)")
     image_size: int = _f(84, "the random (training) and centre (acting) crop of the --size render")
     compute_dtype: Literal["float32", "bfloat16"] = _f("float32", "dtype of convs and matmuls (params, losses and optimiser states stay float32)")
+    conv_layout: ConvLayout = _f("auto", _CONV_LAYOUT_HELP)
 
     def __post_init__(self):
         _at_least(self, 1, "num_filters", "num_conv_layers", "feature_dim", "hidden_dim", "actor_update_every",

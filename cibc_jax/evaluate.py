@@ -187,10 +187,11 @@ def video_program(cfg, env, video_size: int | None = None, colors: str | None = 
 
 
 def main(argv=None) -> int:
-    from cibc_jax import diskfull
+    from cibc_jax import diskfull, xla_flags
     from cibc_jax import run_dir as rd
     from cibc_jax.config import ConfigError
 
+    xla_flags.apply_gpu_defaults()   # before any backend starts
     args = build_parser().parse_args(argv)
     try:
         record = evaluate(args.run, args.frames, args.episodes, args.seed, args.video, args.video_size,

@@ -2,12 +2,13 @@
 and the replay sampler's cost.
 
     python experiments/bench_seeds.py [--seeds 5] [--batch 512] [--dtypes bfloat16]
-        [--forms map/xla vmap/xla vmap/seedwise vmap/patches] [--profile DIR]
+        [--forms map/xla vmap/xla vmap/seedwise vmap/patches] [--layout auto] [--profile DIR]
 
 `map` runs the single-seed program once per seed (`lax.map`); `vmap` batches the seeds,
 which turns every `xla` conv into a grouped conv (one group per seed), `seedwise` convs stay
 one plain conv per seed (`networks.conv`), and `patches` convs (patch extraction + matmul,
-`SACConfig.conv_impl`) vmap into batched matmuls.
+`SACConfig.conv_impl`) vmap into batched matmuls; `--layout` is every form's `conv_layout`
+(networks.tensor_cores).
 One timed call is a jitted `lax.scan` over `transfer_every` updates (the full schedule,
 like bench_update.py); 1 seed with the same form is timed too, for the ratio S seeds / 1.
 The sampler rows time drawing `batch` transitions per seed from buffers of `--capacity`
@@ -34,6 +35,7 @@ def parse_args(argv=None):
                    help="seed counts per form (default: 1 and --seeds)")
     p.add_argument("--profile", default=None,
                    help="also trace one timed call of each form and seed count into DIR/<form>_S<seeds>")
+    p.add_argument("--layout", default="auto", choices=["auto", "plain", "pad", "s2d"])
     p.add_argument("--size", type=int, default=84)
     p.add_argument("--capacity", type=int, default=100_000)
     p.add_argument("--repeats", type=int, default=3)
@@ -82,7 +84,8 @@ def main(argv=None):
         for form in args.forms:
             loop, conv = form.split("/")
             cibc = agent.CIBC(agent.SAC(agent.SACConfig(hidden_dim=args.hidden_dim, compute_dtype=dtype,
-                                                        conv_impl=conv)), agent.CIBCConfig())
+                                                        conv_impl=conv, conv_layout=args.layout)),
+                              agent.CIBCConfig())
             cycle = cibc.config.transfer_every
             for s in sorted(set(args.seed_counts or {1, args.seeds})):
                 states = seeds.init_seeds(cibc, jax.random.split(jax.random.PRNGKey(1), s), obs_shape, a)
@@ -90,7 +93,7 @@ def main(argv=None):
                 run = jax.jit(update_cycle(loop, cibc, s, cycle))
                 sec, first, _ = timing.time_call(run, states, batches, jax.random.PRNGKey(2), repeats=args.repeats)
                 ms = 1e3 * sec / cycle
-                rows.append(dict(kind="update", loop=loop, conv=conv, dtype=dtype, seeds=s, batch=b,
+                rows.append(dict(kind="update", loop=loop, conv=conv, layout=args.layout, dtype=dtype, seeds=s, batch=b,
                                  ms_per_update_all_seeds=ms, ms_per_seed=ms / s, compile_plus_first_s=first))
                 print(f"update {form:13s} {dtype:9s} S={s} B={b}: {ms:8.3f} ms for all seeds "
                       f"({ms / s:.3f} ms/seed; compile {first:.0f}s)", flush=True)

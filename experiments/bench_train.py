@@ -4,7 +4,8 @@ the in-loop evaluation's share, and XLA's cost analysis (which needs no GPU).
     python experiments/bench_train.py [--task walker_walk] [--configs 1x20 1x50 5x20] [--bf16]
         [--mode time cost] [--iterations 40] [--profile DIR]
 
-A config `SxN[:loop[:conv]]` is S seeds with N envs each (seed loop and encoder conv form optional), everything else the paper's protocol (batch 512,
+A config `SxN[:loop[:conv[:layout]]]` is S seeds with N envs each (seed loop, encoder conv form and
+`conv_layout` optional), everything else the paper's protocol (batch 512,
 one update per agent step, 10 evaluation episodes every 10k frames). `time` compiles the
 chunk (`cibc_jax.loop.make_chunk`) for walker at 84x84, runs past the 1000 random warm-up
 steps, then times `--iterations` steady iterations; the breakdown times each stage alone as
@@ -43,21 +44,24 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def make_config(args, seeds: int, num_envs: int, seed_loop: str | None = None, conv: str = "xla"):
+def make_config(args, seeds: int, num_envs: int, seed_loop: str | None = None, conv: str = "xla",
+                layout: str = "auto"):
     """Full CIBC on SAC at the benchmark's sizes."""
     from cibc_jax.config import CIBCConfig, SACConfig, TrainConfig
     agent = SACConfig(hidden_dim=args.hidden_dim, compute_dtype="bfloat16" if args.bf16 else "float32",
-                      conv_impl=conv)
+                      conv_impl=conv, conv_layout=layout)
     return TrainConfig(task=args.task, seeds=seeds, num_envs=num_envs, batch_size=args.batch, height=args.size,
                        width=args.size, replay_capacity=args.replay_capacity,
                        seed_loop=seed_loop or args.seed_loop, agent=agent, cibc=CIBCConfig())
 
 
 def parse_spec(spec: str):
-    """'SxN[:map|vmap[:xla|patches]]' -> (seeds, envs, seed loop or None, conv)."""
+    """'SxN[:map|vmap[:xla|seedwise|patches[:auto|plain|pad|s2d]]]' -> (seeds, envs, seed loop or None, conv,
+    layout)."""
     parts = spec.lower().split(":")
     seeds, envs_per_seed = (int(x) for x in parts[0].split("x"))
-    return seeds, envs_per_seed, (parts[1] if len(parts) > 1 else None), (parts[2] if len(parts) > 2 else "xla")
+    return (seeds, envs_per_seed, (parts[1] if len(parts) > 1 else None), (parts[2] if len(parts) > 2 else "xla"),
+            (parts[3] if len(parts) > 3 else "auto"))
 
 
 def cost_rows(args) -> list[dict]:
@@ -115,13 +119,13 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
     from cibc_jax.agent import make_agent
     from cibc_jax.schedule import make_schedule
 
-    seeds, num_envs, seed_loop, conv = parse_spec(spec)
-    cfg = make_config(args, seeds, num_envs, seed_loop, conv)
+    seeds, num_envs, seed_loop, conv, conv_layout = parse_spec(spec)
+    cfg = make_config(args, seeds, num_envs, seed_loop, conv, conv_layout)
     schedule = make_schedule(cfg)
     env = envs.make(cfg.task, **cfg.env_kwargs())
     agent = make_agent(cfg)
     layout = runner._layout(cfg, schedule, env)
-    name = f"{seeds}x{num_envs}:{cfg.seed_loop}:{conv}"
+    name = f"{seeds}x{num_envs}:{cfg.seed_loop}:{conv}:{conv_layout}"
     print(f"[{name}] {seeds} seed(s) x {num_envs} envs, {layout.cohorts} eval cohort(s) x {cfg.eval_episodes} envs; "
           f"{float(schedule.updates_per_iteration):g} updates/iteration", flush=True)
     t0 = time.perf_counter()

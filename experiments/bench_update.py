@@ -1,13 +1,15 @@
 """Agent update cost: ms per update, amortised over the CIBC schedule.
 
     python experiments/bench_update.py [--batch 256 512] [--variants baseline style content full]
-                                       [--dtypes float32 bfloat16] [--cycles 2]
+                                       [--dtypes float32 bfloat16] [--layouts auto plain pad s2d]
 
 One timed call is the agent's `update_many` over `transfer_every` (T_s = 100) updates, each on its
 own random 84x84x9 uint8 batch passed as an argument (walker's 6-dim actions), as the training loop runs them, so the
 style/content/adversarial steps that run once per cycle are included at their real rate. Warmed up first; the
 median over `--repeats` calls is reported. With an older checkout first on PYTHONPATH (one
-without `update_many`) it times that code's `agent.update` the same way, for before/after figures. Writes JSON (default bench_results/bench_update.json).
+without `update_many`) it times that code's `agent.update` the same way, for before/after figures.
+`--layouts`: the encoders' and transfer nets' `conv_layout` (networks.tensor_cores; an older
+checkout has none and runs its own convs). Writes JSON (default bench_results/bench_update.json).
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ def parse_args(argv=None):
     p.add_argument("--batch", nargs="+", type=int, default=[256, 512])
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
+    p.add_argument("--layouts", nargs="+", default=["auto"], choices=["auto", "plain", "pad", "s2d"])
     p.add_argument("--size", type=int, default=84)
     p.add_argument("--frame-stack", type=int, default=3)
     p.add_argument("--action-size", type=int, default=6)
@@ -50,7 +53,8 @@ def random_batches(key, count: int, batch: int, obs_shape, action_size: int) -> 
                 reward=jax.random.uniform(k[3], shape), terminal=jnp.zeros(shape))
 
 
-def cycle_setup(agent_module, variant: str, dtype: str, hidden_dim: int, obs_shape, action_size: int):
+def cycle_setup(agent_module, variant: str, dtype: str, hidden_dim: int, obs_shape, action_size: int,
+                layout: str = "auto"):
     """(run, state, cycle): `run(state, batches, keys) -> (state, critic losses)` runs one schedule
     cycle (`cycle` = T_s updates) of `variant`; `state` is a fresh agent state.
 
@@ -62,8 +66,12 @@ def cycle_setup(agent_module, variant: str, dtype: str, hidden_dim: int, obs_sha
 
     key = jax.random.PRNGKey(1)
     if hasattr(agent_module, "make_agent"):
+        import dataclasses
+
         from cibc_jax.config import CIBCConfig, SACConfig
-        base = agent_module.SAC(SACConfig(hidden_dim=hidden_dim, compute_dtype=dtype))
+        fields = {f.name for f in dataclasses.fields(SACConfig)}
+        layout_field = dict(conv_layout=layout) if "conv_layout" in fields else {}   # older trees have none
+        base = agent_module.SAC(SACConfig(hidden_dim=hidden_dim, compute_dtype=dtype, **layout_field))
         agent = base if variant == "baseline" else agent_module.CIBC(base, CIBCConfig(**VARIANTS[variant]))
         cycle = CIBCConfig().transfer_every
         # One compiled init (eagerly its ~90 operations each compile on their own).
@@ -100,8 +108,9 @@ def main(argv=None):
     rows = []
     for b in args.batch:
         for dtype in args.dtypes:
-            for variant in args.variants:
-                run, state, cycle = cycle_setup(agent, variant, dtype, args.hidden_dim, obs_shape, args.action_size)
+            for variant, layout in ((v, lay) for v in args.variants for lay in args.layouts):
+                run, state, cycle = cycle_setup(agent, variant, dtype, args.hidden_dim, obs_shape, args.action_size,
+                                                layout)
                 # Every update of one schedule cycle, each on its own batch, as the loop runs them.
                 batches = random_batches(jax.random.PRNGKey(0), cycle, b, obs_shape, args.action_size)
                 keys = jax.random.split(jax.random.PRNGKey(3), cycle)
@@ -110,10 +119,11 @@ def main(argv=None):
                     lambda carry: run(carry[0], batches, keys), (state, None), repeats=args.repeats, donate=True)
                 del batches
                 ms = 1e3 * sec / cycle
-                rows.append(dict(batch=b, dtype=dtype, variant=variant, ms_per_update=ms,
+                rows.append(dict(batch=b, dtype=dtype, variant=variant, layout=layout, ms_per_update=ms,
                                  compile_plus_first_s=compile_s, updates_per_cycle=cycle,
                                  finite=bool(np.isfinite(np.asarray(losses)).all())))
-                print(f"B={b:4d} {dtype:9s} {variant:9s} {ms:8.3f} ms/update (compile {compile_s:.0f}s)", flush=True)
+                print(f"B={b:4d} {dtype:9s} {variant:9s} {layout:5s} {ms:8.3f} ms/update (compile {compile_s:.0f}s)",
+                      flush=True)
                 timing.save(args.out, dict(obs_shape=obs_shape, package=package, rows=rows))
     print(f"wrote {args.out}")
 

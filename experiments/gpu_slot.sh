@@ -17,7 +17,11 @@
 # RES out at the end of every command (`experiments/gpu_pack.sh RES OUT`). Steps:
 #   seeds    bench_seeds: ms per update of 1 and 5 seeds by seed loop and conv form, each profiled
 #   conv     bench_conv: the encoder's convs alone, by layer and form
-#   update   bench_update of this checkout: ms/update at B=512 bf16, SAC base and full CIBC
+#   update   bench_update of this checkout: ms/update at B=512 bf16, SAC base and full CIBC, in each conv
+#            layout (LAYOUTS, default "plain pad s2d"; networks.tensor_cores), profiled (auto) into
+#            update_profile.txt
+#   flags    bench_update of full CIBC (auto layout) under each XLA flag set of cibc_jax.xla_flags.CANDIDATES
+#            (FLAG_SETS), one process each: XLA reads its flags once
 #   train    a real walker_walk run (TRAIN_ARGS; default 1 seed x 20 envs, 40k frames, bf16; TRAIN_TREE:
 #            the code of another tree, e.g. a git archive of an older commit),
 #            then run_summary's breakdown and the curve (partial if the slot ends first)
@@ -67,8 +71,23 @@ step_conv() {
   timeout ${CONV_SECONDS:-150} python3 "$here/bench_conv.py" --out "$res/conv.json" 2>&1 | quiet | tee "$res/conv.txt"
 }
 step_update() {
-  timeout ${UPDATE_SECONDS:-200} python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 \
-    --variants baseline full --out "$res/update_after.json" 2>&1 | quiet | tee "$res/update_after.txt"
+  timeout ${UPDATE_SECONDS:-300} python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 \
+    --variants baseline full --layouts ${LAYOUTS:-plain pad s2d} --out "$res/update_after.json" 2>&1 | quiet \
+    | tee "$res/update_after.txt"
+  timeout ${SEEDS_SECONDS:-150} python3 "$here/bench_seeds.py" --seeds 1 --seed-counts 1 --forms map/xla \
+    --no-sampler --profile /tmp/prof_update --out "$res/update_seeds_1.json" 2>&1 | quiet | tee -a "$res/update_after.txt"
+  for d in /tmp/prof_update/*; do
+    echo "== $(basename "$d")"; python3 "$here/profile_summary.py" "$d" --top 40
+  done > "$res/update_profile.txt" 2>&1
+}
+step_flags() {
+  local names; names=${FLAG_SETS:-$(python3 -c 'from cibc_jax.xla_flags import CANDIDATES; print(*CANDIDATES)')}
+  for name in $names; do
+    local flags; flags=$(python3 -c "from cibc_jax.xla_flags import CANDIDATES; print(*CANDIDATES['$name'])")
+    echo "== flags $name: $flags"
+    XLA_FLAGS="${XLA_FLAGS:-} $flags" CIBC_XLA_DEFAULTS=0 timeout ${FLAG_SECONDS:-100} python3 "$here/bench_update.py" \
+      --batch 512 --dtypes bfloat16 --variants full --out "$res/flags_$name.json" 2>&1 | quiet
+  done | tee "$res/flags.txt"
 }
 step_before() {
   [ -d .before/cibc_jax ] || { echo "no .before/cibc_jax: skipped"; return; }

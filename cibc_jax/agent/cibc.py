@@ -62,8 +62,10 @@ class CIBCParts:
 @functools.lru_cache(maxsize=None)
 def cibc_parts(config: CIBCConfig, base) -> CIBCParts:
     """The transfer-net module, CIBC's optimisers and losses for a config over `base`, built once."""
-    conv = "seedwise" if getattr(getattr(base, "config", None), "conv_impl", "xla") == "seedwise" else "xla"
-    transfer = TransferNet(config.transfer_channels, config.transfer_layers, base.compute_dtype, conv)
+    base_config = getattr(base, "config", None)
+    conv = "seedwise" if getattr(base_config, "conv_impl", "xla") == "seedwise" else "xla"
+    transfer = TransferNet(config.transfer_channels, config.transfer_layers, base.compute_dtype, conv,
+                           getattr(base_config, "conv_layout", "auto"))
     return CIBCParts(transfer=transfer, adversary_opt=optax.adam(config.adversary_lr),
                      style_opt=optax.adam(config.style_lr), content_opt=optax.adam(config.content_lr),
                      losses=make_cibc_losses(config, transfer, base.features))

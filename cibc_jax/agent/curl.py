@@ -52,7 +52,7 @@ class CURLModules:
 def curl_modules(config: CURLConfig, action_size: int) -> CURLModules:
     dtype = compute_dtype(config)
     return CURLModules(
-        encoder=CURLEncoder(config.num_filters, config.num_conv_layers, config.feature_dim, dtype),
+        encoder=CURLEncoder(config.num_filters, config.num_conv_layers, config.feature_dim, dtype, config.conv_layout),
         q=CURLQ(config.hidden_dim, dtype),
         actor=CURLActor(action_size, config.feature_dim, config.hidden_dim, config.log_std_min, config.log_std_max,
                         dtype),

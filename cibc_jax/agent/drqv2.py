@@ -44,7 +44,7 @@ class DrQV2Modules:
 @functools.lru_cache(maxsize=None)
 def drqv2_modules(config: DrQV2Config, action_size: int) -> DrQV2Modules:
     dtype = compute_dtype(config)
-    return DrQV2Modules(encoder=DrQEncoder(config.num_filters, dtype),
+    return DrQV2Modules(encoder=DrQEncoder(config.num_filters, dtype, config.conv_layout),
                         actor=DrQActor(action_size, config.feature_dim, config.hidden_dim, dtype),
                         critic=DrQCritic(config.feature_dim, config.hidden_dim, dtype),
                         opt=optax.adam(config.lr))

@@ -56,8 +56,9 @@ def sac_parts(config: SACConfig, action_size: int):
     """(modules, losses) for a config and action size, built once (configs are hashable)."""
     dtype = compute_dtype(config)
     m = SACModules(
-        encoder=Encoder(config.num_filters, config.num_conv_layers, config.feature_dim, dtype, config.conv_impl),
-        convs=EncoderConvs(config.num_filters, config.num_conv_layers, dtype, config.conv_impl),
+        encoder=Encoder(config.num_filters, config.num_conv_layers, config.feature_dim, dtype, config.conv_impl,
+                        config.conv_layout),
+        convs=EncoderConvs(config.num_filters, config.num_conv_layers, dtype, config.conv_impl, config.conv_layout),
         critic=Critic(config.hidden_dim, config.hidden_layers, dtype),
         actor=Actor(action_size, config.hidden_dim, config.hidden_layers, config.log_std_min,
                     config.log_std_max, dtype, config.feature_dim),

@@ -13,7 +13,10 @@ XLA:CPU runs the gradient convolutions JAX emits (input-gradient kernels laid ou
 gradients `f01b_i01o->01bf`) 10-30x slower than the same convolutions in canonical form (measured
 2026-12-18, 2 cores: a 3x3x32x32 conv's gradients at B=32, 15x15 under `lax.map` over 2 seeds
 198 ms -> 14 ms; B=128, 41x41: 18.7 s -> 0.6 s). Its values are `nn.Conv`'s (float rounding).
-`make_conv("xla", ...)` gives it on the CPU backend and `nn.Conv` elsewhere.
+`make_conv("xla", ...)` gives it; on other backends its gradients are JAX's own (cuDNN's layouts).
+
+Every conv here takes a `layout` (`networks.tensor_cores`): the same function with its operands
+padded or rearranged into the channel counts that tensor cores take.
 """
 from __future__ import annotations
 
@@ -24,6 +27,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
+
+from cibc_jax.networks.tensor_cores import conv_in_layout, explicit_pads
 
 DIMENSIONS = ("NHWC", "HWIO", "NHWC")
 
@@ -69,13 +74,6 @@ def seedwise_conv(strides: tuple, padding: str) -> Callable:
     return conv
 
 
-def _pads(x_shape, kernel_shape, strides, padding):
-    """Explicit (low, high) pads per spatial dim for 'VALID', 'SAME' or explicit pairs."""
-    if isinstance(padding, str):
-        return [tuple(p) for p in jax.lax.padtype_to_pads(x_shape[1:3], kernel_shape[:2], strides, padding)]
-    return [tuple(p) for p in padding]
-
-
 @functools.lru_cache(maxsize=None)
 def canonical_grad_conv(strides: tuple, padding) -> Callable:
     """`conv(x, kernel)`: `lax.conv_general_dilated` (NHWC, HWIO) whose gradients are convolutions
@@ -91,7 +89,7 @@ def canonical_grad_conv(strides: tuple, padding) -> Callable:
     def backward(res, g):
         x, kernel = res
         kh, kw = kernel.shape[:2]
-        pads = _pads(x.shape, kernel.shape, strides, padding)
+        pads = explicit_pads(x.shape, kernel.shape, strides, padding)
         flipped = jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2)
         grad_pads = []
         for d, k in enumerate((kh, kw)):
@@ -114,8 +112,9 @@ def canonical_grad_conv(strides: tuple, padding) -> Callable:
 
 class Conv(nn.Module):
     """`nn.Conv(features, kernel_size, strides, padding, dtype, kernel_init, bias_init)`: the same
-    parameters (`kernel` (kh, kw, in, out), `bias` (out,)) and function, its gradients in canonical
-    layout (`canonical_grad_conv`). Named like `nn.Conv`, so that unnamed instances get `nn.Conv`'s
+    parameters (`kernel` (kh, kw, in, out), `bias` (out,)) and function, computed in `layout`'s form
+    (`tensor_cores.conv_in_layout`); on the CPU backend its gradients in canonical layout
+    (`canonical_grad_conv`). Named like `nn.Conv`, so that unnamed instances get `nn.Conv`'s
     names (Conv_0, ...)."""
     features: int
     kernel_size: Sequence[int] = (3, 3)
@@ -124,32 +123,37 @@ class Conv(nn.Module):
     dtype: jnp.dtype = jnp.float32
     kernel_init: Callable = nn.initializers.lecun_normal()
     bias_init: Callable = nn.initializers.zeros
+    layout: str = "plain"   # tensor_cores.LAYOUTS
 
     @nn.compact
     def __call__(self, x):
         kh, kw = self.kernel_size
         kernel = self.param("kernel", self.kernel_init, (kh, kw, x.shape[-1], self.features))
         bias = self.param("bias", self.bias_init, (self.features,))
-        return self.conv()(x.astype(self.dtype), kernel.astype(self.dtype)) + bias.astype(self.dtype)
+        y = conv_in_layout(self.conv, x.astype(self.dtype), kernel.astype(self.dtype), tuple(self.strides),
+                           self.padding, self.layout)
+        return y + bias.astype(self.dtype)
 
-    def conv(self) -> Callable:
-        return canonical_grad_conv(tuple(self.strides), self.padding)
+    @staticmethod
+    def conv(strides: tuple, padding) -> Callable:
+        """`conv(x, kernel)` of these strides and padding: canonical gradients on the CPU backend."""
+        return canonical_grad_conv(strides, padding) if jax.default_backend() == "cpu" else _plain(strides, padding)
 
 
 class SeedwiseConv(Conv):
     """`nn.Conv(features, kernel_size, strides, padding, dtype)` with the same parameters and the
     same function; only its batching differs (`seedwise_conv`)."""
 
-    def conv(self) -> Callable:
-        return seedwise_conv(tuple(self.strides), self.padding)
+    @staticmethod
+    def conv(strides: tuple, padding) -> Callable:
+        return seedwise_conv(strides, padding)
 
 
 def make_conv(impl: str, features: int, strides=(1, 1), padding: str = "VALID", dtype=jnp.float32,
-              name: str | None = None, **init) -> nn.Module:
-    """The conv module an `impl` names: 'xla' (`nn.Conv`; `Conv` on the CPU backend, whose own
-    gradient convolutions are slow inside loops) or 'seedwise' (`SeedwiseConv`). `init`:
-    `kernel_init` / `bias_init` for 'xla'."""
-    if impl == "seedwise":
-        return SeedwiseConv(features, (3, 3), tuple(strides), padding, dtype, name=name)
-    module = Conv if jax.default_backend() == "cpu" else nn.Conv
-    return module(features, (3, 3), strides=tuple(strides), padding=padding, dtype=dtype, name=name, **init)
+              name: str | None = None, layout: str = "auto", **init) -> nn.Module:
+    """The 3x3 conv module an `impl` names, in `layout`'s form (`tensor_cores`): 'xla' (`Conv`:
+    XLA's convolution, with canonical gradients on the CPU backend, whose own gradient convolutions
+    are slow inside loops) or 'seedwise' (`SeedwiseConv`). `init`: `kernel_init` / `bias_init`."""
+    module = SeedwiseConv if impl == "seedwise" else Conv
+    return module(features, (3, 3), strides=tuple(strides), padding=padding, dtype=dtype, name=name,
+                  layout=layout, **init)

@@ -37,6 +37,7 @@ class CURLConvs(nn.Module):
     num_filters: int = 32
     num_layers: int = 4
     dtype: jnp.dtype = jnp.float32
+    conv_layout: str = "auto"   # networks.tensor_cores
 
     @nn.compact
     def __call__(self, x):
@@ -46,7 +47,8 @@ class CURLConvs(nn.Module):
         for i in range(self.num_layers):
             stride = 2 if i == 0 else 1
             x = nn.relu(make_conv("xla", self.num_filters, (stride, stride), "VALID", self.dtype, name=f"conv{i}",
-                                  kernel_init=delta_orthogonal(), bias_init=nn.initializers.zeros)(x))
+                                  kernel_init=delta_orthogonal(), bias_init=nn.initializers.zeros,
+                                  layout=self.conv_layout)(x))
         return x.reshape(batch_shape + (-1,)).astype(jnp.float32)
 
 
@@ -67,9 +69,10 @@ class CURLEncoder(nn.Module):
     num_layers: int = 4
     feature_dim: int = 50
     dtype: jnp.dtype = jnp.float32
+    conv_layout: str = "auto"   # networks.tensor_cores
 
     def setup(self):
-        self.convs = CURLConvs(self.num_filters, self.num_layers, self.dtype)
+        self.convs = CURLConvs(self.num_filters, self.num_layers, self.dtype, self.conv_layout)
         self.head = CURLHead(self.feature_dim, self.dtype)
 
     def __call__(self, x):

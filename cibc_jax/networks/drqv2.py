@@ -23,6 +23,7 @@ class DrQEncoder(nn.Module):
     Float inputs (transfer-net maps) are taken in pixel / 255 units: only the 0.5 is removed."""
     num_filters: int = 32
     dtype: jnp.dtype = jnp.float32
+    conv_layout: str = "auto"   # networks.tensor_cores
 
     @nn.compact
     def __call__(self, x):
@@ -31,7 +32,7 @@ class DrQEncoder(nn.Module):
         x = (x.astype(self.dtype) / 255 if x.dtype == jnp.uint8 else x.astype(self.dtype)) - 0.5
         for i, stride in enumerate((2, 1, 1, 1)):
             x = nn.relu(make_conv("xla", self.num_filters, (stride, stride), "VALID", self.dtype, name=f"conv{i}",
-                                  **_CONV)(x))
+                                  layout=self.conv_layout, **_CONV)(x))
         return x.reshape(batch_shape + (-1,)).astype(jnp.float32)
 
 

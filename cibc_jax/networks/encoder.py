@@ -34,9 +34,9 @@ class PatchConv(nn.Module):
         return patches @ matrix.astype(self.dtype) + bias.astype(self.dtype)
 
 
-def _convs(x: jnp.ndarray, num_filters: int, num_layers: int, dtype, conv: str) -> jnp.ndarray:
+def _convs(x: jnp.ndarray, num_filters: int, num_layers: int, dtype, conv: str, layout: str) -> jnp.ndarray:
     """G_f's conv layers (named conv0..), inside the calling module: images (..., H, W, C) ->
-    flat ReLU features (..., h * w * num_filters) in `dtype`."""
+    flat ReLU features (..., h * w * num_filters) in `dtype`; `layout` as `tensor_cores` names them."""
     batch_shape = x.shape[:-3]
     x = x.reshape((-1,) + x.shape[-3:])
     x = x.astype(dtype) / 255 if x.dtype == jnp.uint8 else x.astype(dtype)
@@ -45,7 +45,7 @@ def _convs(x: jnp.ndarray, num_filters: int, num_layers: int, dtype, conv: str) 
         if conv == "patches":
             x = PatchConv(num_filters, (3, 3), strides, dtype=dtype, name=f"conv{i}")(x)
         else:
-            x = make_conv(conv, num_filters, strides, "VALID", dtype, name=f"conv{i}")(x)
+            x = make_conv(conv, num_filters, strides, "VALID", dtype, name=f"conv{i}", layout=layout)(x)
         x = nn.relu(x)
     return x.reshape(batch_shape + (-1,))
 
@@ -68,6 +68,7 @@ class Encoder(nn.Module):
     LayerNorm and the output are float32.
     `conv="patches"` computes the same convs as patches + matmul (`PatchConv`); `conv="seedwise"`
     as one plain conv per seed when seeds are vmapped (`networks.conv.SeedwiseConv`).
+    `conv_layout` (`networks.tensor_cores`): the convs' operands in tensor-core shapes, same function.
     Its parameters are `conv0..` (what `EncoderConvs` reads) and `fc`, `ln` (`EncoderHead`'s).
     """
     num_filters: int = 32
@@ -75,11 +76,12 @@ class Encoder(nn.Module):
     feature_dim: int = 50
     dtype: jnp.dtype = jnp.float32
     conv: str = "xla"
+    conv_layout: str = "auto"
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        return _head(_convs(x, self.num_filters, self.num_layers, self.dtype, self.conv), self.feature_dim,
-                     self.dtype)
+        return _head(_convs(x, self.num_filters, self.num_layers, self.dtype, self.conv, self.conv_layout),
+                     self.feature_dim, self.dtype)
 
 
 class EncoderConvs(nn.Module):
@@ -89,10 +91,11 @@ class EncoderConvs(nn.Module):
     num_layers: int = 4
     dtype: jnp.dtype = jnp.float32
     conv: str = "xla"
+    conv_layout: str = "auto"
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        return _convs(x, self.num_filters, self.num_layers, self.dtype, self.conv)
+        return _convs(x, self.num_filters, self.num_layers, self.dtype, self.conv, self.conv_layout)
 
 
 class EncoderHead(nn.Module):

@@ -17,6 +17,7 @@ class TransferNet(nn.Module):
     num_layers: int = 3
     dtype: jnp.dtype = jnp.float32
     conv: str = "xla"  # or "seedwise": one plain conv per seed under vmap (networks.conv)
+    conv_layout: str = "auto"   # networks.tensor_cores: 9-channel operands padded to 16
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -24,6 +25,8 @@ class TransferNet(nn.Module):
         batch_shape = x.shape[:-3]
         y = x.reshape((-1,) + x.shape[-3:]).astype(self.dtype)
         for i in range(self.num_layers - 1):
-            y = nn.relu(make_conv(self.conv, self.channels, (1, 1), "SAME", self.dtype, name=f"conv{i}")(y))
-        y = make_conv(self.conv, out_channels, (1, 1), "SAME", self.dtype, name=f"conv{self.num_layers - 1}")(y)
+            y = nn.relu(make_conv(self.conv, self.channels, (1, 1), "SAME", self.dtype, name=f"conv{i}",
+                                   layout=self.conv_layout)(y))
+        y = make_conv(self.conv, out_channels, (1, 1), "SAME", self.dtype, name=f"conv{self.num_layers - 1}",
+                      layout=self.conv_layout)(y)
         return y.astype(jnp.float32).reshape(batch_shape + y.shape[-3:])
