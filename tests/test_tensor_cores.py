@@ -140,3 +140,46 @@ def test_conv_channels_reads_the_compiled_program():
     s2d = conv_channels(program("s2d"))
     assert len(s2d) == 3 and off_multiple(s2d) == []
     assert any(c["kernel"][:3] == (2, 2, 40) for c in s2d)
+
+
+def _agent_and_batches(agent_name: str, layout: str, transfer_every: int, n: int):
+    """A small CIBC agent over `agent_name` (its walker config) in `layout`, its fresh state, and `n`
+    replay-like batches of 16 with their keys."""
+    import dataclasses
+
+    from cibc_jax.agent import make_agent
+    from cibc_jax.config import CIBCConfig
+    from cibc_jax.defaults import defaults_for
+
+    cfg = defaults_for(agent_name, "walker_walk", cibc=True)
+    size = 40 if agent_name == "curl" else 32
+    base = dict(hidden_dim=32, conv_layout=layout, **({"image_size": 32} if agent_name == "curl" else {}))
+    agent = make_agent(dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, **base), cibc=CIBCConfig(
+        transfer_channels=8, transfer_every=transfer_every, encoder_adv_every=transfer_every)))
+    obs_shape, b = (size, size, 9), 16
+    k = jax.random.split(jax.random.PRNGKey(5), 5)
+    batches = dict(obs=jax.random.randint(k[0], (n, b) + obs_shape, 0, 256).astype(jnp.uint8),
+                   next_obs=jax.random.randint(k[1], (n, b) + obs_shape, 0, 256).astype(jnp.uint8),
+                   action=jax.random.uniform(k[2], (n, b, 6), minval=-1, maxval=1),
+                   reward=jax.random.uniform(k[3], (n, b)), terminal=jnp.zeros((n, b)),
+                   discount=jnp.full((n, b), 0.99), agent_steps=jnp.arange(n) * 2)
+    batches = {key: batches[key] for key in agent.batch_spec.keys}
+    return agent, agent.init(jax.random.PRNGKey(6), obs_shape, 6), batches, jax.random.split(k[4], n)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agent_name", ["sac", "drqv2", "curl"])
+def test_one_update_is_the_same_in_every_layout(agent_name):
+    """Learning unchanged, step by step: one full update (critic, actor, temperature, both transfer
+    nets, the encoder's adversarial step) from the same state, batch and key gives the plain
+    layout's losses in `s2d` and `pad` (float32). (Its new parameters are no test: Adam's first
+    step is lr * g / (|g| + eps), which rounding flips where a gradient is near zero; the networks'
+    gradients are compared directly above.)"""
+    def step(layout):
+        agent, state, batches, keys = _agent_and_batches(agent_name, layout, 1, 1)
+        _, metrics = jax.jit(agent.update)(state, jax.tree.map(lambda x: x[0], batches), keys[0])
+        return {name: v for name, v in metrics.items() if name != "counts"}
+    plain = step("plain")
+    assert float(plain["style_infonce"]) != 0.0 and float(plain["adv_total"]) != 0.0
+    for layout in ("s2d", "pad"):
+        chex.assert_trees_all_close(step(layout), plain, rtol=1e-4, atol=1e-5)
