@@ -3,7 +3,9 @@
     DIR/iter_NNNNNNNNN/   orbax's files of the carry's arrays, by name, and meta.json: the config,
                           the iteration, the zero-size leaves, and every file's size and CRC-32
 
-A checkpoint exists whole or not at all (written under `.tmp`, then renamed). On restore each
+A checkpoint exists whole or not at all (written under `.tmp`, then renamed); where a kill falls
+between the renames of a same-iteration save, the next start keeps the newest whole copy
+(`checkpoint_files.recover_interrupted`). On restore each
 file's size and CRC-32 are checked against meta.json before orbax reads anything, so a
 truncated, deleted or overwritten file is named exactly and no read is left pending (a failed
 orbax read leaves TensorStore callbacks that print tracebacks into a closed event loop later).
@@ -13,28 +15,22 @@ unreadable one is kept, renamed `*.unreadable`.
 """
 from __future__ import annotations
 
-import contextlib
-import gc
 import glob
-import io
 import json
-import logging
 import math
 import os
 import re
 import shutil
-import sys
 import time
-import warnings
-import zlib
 from typing import Any, Callable
 
 import numpy as np
 
+from cibc_jax import checkpoint_files, orbax_reports
 from cibc_jax.config import TrainConfig, differences
 
-PREFIX = "iter_"
-META = "meta.json"
+PREFIX = checkpoint_files.PREFIX
+META = checkpoint_files.META
 REASON_CHARS = 200
 
 
@@ -122,52 +118,6 @@ def reason(err: BaseException, limit: int = REASON_CHARS) -> str:
     return type(chain[0]).__name__
 
 
-@contextlib.contextmanager
-def _contained():
-    """orbax/TensorStore log every failure at length, and a failed restore can leave reads pending
-    that report their own errors when collected (Python's 'Exception ignored in <coroutine ...>').
-    Inside this block their logs and output go nowhere, and what a failure leaves behind is
-    collected before the block ends, so the user sees our one line and nothing later."""
-    loggers = [logging.getLogger(n) for n in ("absl", "orbax", "jax", "tensorstore", "asyncio")]
-    levels = [lg.level for lg in loggers]
-    hook = sys.unraisablehook
-    for lg in loggers:
-        lg.setLevel(logging.CRITICAL)
-    sys.unraisablehook = lambda unraisable: None
-    try:
-        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()), \
-                warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # e.g. orbax's note that a partial restore is partial
-            try:
-                yield
-            finally:
-                gc.collect()
-    finally:
-        sys.unraisablehook = hook
-        for lg, level in zip(loggers, levels):
-            lg.setLevel(level)
-
-
-def _quiet_after_failed_save() -> None:
-    """After a save failed, orbax's background writes can still report it when they are collected,
-    even at interpreter exit (asyncio's "Task exception was never retrieved", 'Exception ignored'):
-    from now on those reports of orbax's and TensorStore's go nowhere; the run ends with our line."""
-    logging.getLogger("asyncio").setLevel(logging.CRITICAL + 1)
-    previous = sys.unraisablehook
-
-    def hook(unraisable):
-        frames = []
-        tb = getattr(unraisable.exc_value, "__traceback__", None)
-        while tb is not None:
-            frames.append(tb.tb_frame.f_code.co_filename)
-            tb = tb.tb_next
-        if any(k in f for f in frames for k in ("orbax", "tensorstore", "asyncio")) or \
-                any(k in repr(unraisable.object) for k in ("orbax", "tensorstore", "coroutine")):
-            return
-        previous(unraisable)
-    sys.unraisablehook = hook
-
-
 # ---------------------------------------------------------------------------------------- listing
 
 def listing(directory: str) -> list[tuple[int, str]]:
@@ -182,54 +132,21 @@ def listing(directory: str) -> list[tuple[int, str]]:
     return sorted(out)
 
 
-def _crc32(path: str, chunk: int = 1 << 24) -> int:
-    """CRC-32 of a file's bytes (zlib's: about 3 GB/s on one core)."""
-    value = 0
-    with open(path, "rb") as f:
-        while True:
-            block = f.read(chunk)
-            if not block:
-                return value
-            value = zlib.crc32(block, value)
-
-
-def _file_sums(path: str) -> dict:
-    """Every file under a checkpoint but meta.json: relative path -> {"bytes", "crc32"}."""
-    sums = {}
-    for here, _, files in os.walk(path):
-        for name in files:
-            full = os.path.join(here, name)
-            rel = os.path.relpath(full, path)
-            if rel != META:
-                sums[rel] = {"bytes": os.path.getsize(full), "crc32": _crc32(full)}
-    return sums
-
-
 # ---------------------------------------------------------------------------------------- save
 
-def unfinished(directory: str) -> list[str]:
-    """Checkpoint folders a run left unfinished (killed, or out of space, while saving): ours
-    (`iter_N.tmp`, `iter_N.old`) and orbax's own temporaries (`*.orbax-checkpoint-tmp*`)."""
-    if not os.path.isdir(directory):
-        return []
-    return sorted(os.path.join(directory, n) for n in os.listdir(directory)
-                  if n.startswith(PREFIX) and (".tmp" in n or n.endswith(".old")))
-
-
-def remove_unfinished(directory: str) -> list[str]:
-    """Remove `unfinished(directory)`; returns the names removed."""
-    gone = unfinished(directory)
-    for path in gone:
-        shutil.rmtree(path, ignore_errors=True)
-    return [os.path.basename(p) for p in gone]
+def recover_interrupted(directory: str) -> list[str]:
+    """What interrupted saves left, resolved to the newest whole copy of each iteration (one line per
+    iteration; `checkpoint_files.recover_interrupted`)."""
+    return checkpoint_files.recover_interrupted(directory)
 
 
 def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int) -> str:
     """Write `tree` (by name) as the checkpoint of `iteration`, atomically; keep the newest `keep`.
 
-    A save that fails (a full disk, say) leaves no partial folder behind; a full disk or an
-    unwritable place is a `diskfull.WriteError` (one line: what, where, how much room), and orbax's
-    own reports of it (tracebacks of its threads, asyncio's) go nowhere."""
+    A save that fails leaves no partial folder behind; a full disk or an unwritable place is a
+    `diskfull.WriteError` (one line: what, where, how much room), and orbax's own reports of it
+    (tracebacks of its threads, asyncio's) are dropped (`orbax_reports`); any other error, and
+    Ctrl-C, propagate unchanged."""
     import orbax.checkpoint as ocp
 
     from cibc_jax import diskfull
@@ -240,7 +157,7 @@ def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int) -> st
     tmp = final + ".tmp"
     with diskfull.writing("a checkpoint", directory, needed):   # says the room left once the debris is gone
         try:
-            with _contained():
+            with orbax_reports.contained():
                 os.makedirs(directory, exist_ok=True)
                 for path in glob.glob(glob.escape(tmp) + "*"):
                     shutil.rmtree(path)
@@ -248,17 +165,18 @@ def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int) -> st
                     ckpt.save(tmp, arrays)
                 with open(os.path.join(tmp, META), "w") as f:
                     json.dump({**meta, "iteration": iteration, "empty_leaves": empty, "saved_at": time.time(),
-                               "files": _file_sums(tmp)}, f, indent=1)
-        except BaseException:
+                               "files": checkpoint_files.file_sums(tmp)}, f, indent=1)
+        except BaseException as err:
             for path in glob.glob(glob.escape(tmp) + "*"):   # ours and orbax's temporaries: nothing half-written stays
                 shutil.rmtree(path, ignore_errors=True)
-            _quiet_after_failed_save()
+            if isinstance(err, Exception) and diskfull.fault_of(err) is not None:
+                orbax_reports.after_failure()   # its background writes report the fault again later
             raise
     old = None
     if os.path.exists(final):  # the same iteration again (a stop, then the end): the newer state wins
         old = f"{final}.old"
         os.replace(final, old)
-    os.replace(tmp, final)  # a checkpoint exists whole or not at all
+    os.replace(tmp, final)  # a kill between the renames leaves .old and .tmp: recover_interrupted resolves them
     if old:
         shutil.rmtree(old, ignore_errors=True)
     for _, stale in listing(directory)[:-keep]:
@@ -328,39 +246,26 @@ def _skipped_line(skipped: list, quarantine: bool) -> str:
 
 
 def _read_meta(path: str) -> dict:
-    file = os.path.join(path, META)
     try:
-        with open(file) as f:
-            meta = json.load(f)
-        if not isinstance(meta, dict):
-            raise ValueError("not a JSON object")
-        return meta
+        return checkpoint_files.read_meta(path)
     except (OSError, ValueError) as err:
         raise UnreadableCheckpoint(path, f"{META}: {reason(err)}") from None
 
 
 def _check_files(path: str, meta: dict) -> None:
     """Every file meta.json lists is there, at its size, with its CRC-32, before orbax reads any of
-    it: a damaged file is named, and no read is left pending (checkpoints written before
-    2026-12-17 list no files and go to orbax unchecked)."""
-    listed = meta.get("files", {})
-    for rel, want in sorted(listed.items()):
-        full = os.path.join(path, rel)
-        if not os.path.isfile(full):
-            raise UnreadableCheckpoint(path, f"{rel} is missing")
-        actual = os.path.getsize(full)
-        if actual != want["bytes"]:
-            raise UnreadableCheckpoint(path, f"{rel} has {actual:,} bytes of {want['bytes']:,}")
-    for rel, want in sorted(listed.items()):
-        if _crc32(os.path.join(path, rel)) != want["crc32"]:
-            raise UnreadableCheckpoint(path, f"{rel} has changed since it was written (its CRC-32 differs)")
+    it: a damaged file is named, and no read is left pending."""
+    try:
+        checkpoint_files.check_files(path, meta)
+    except checkpoint_files.DamagedFiles as err:
+        raise UnreadableCheckpoint(path, str(err)) from None
 
 
 def _read_metadata(path: str) -> dict:
     import orbax.checkpoint as ocp
 
     try:
-        with _contained(), ocp.StandardCheckpointer() as ckpt:
+        with orbax_reports.contained(), ocp.StandardCheckpointer() as ckpt:
             found = ckpt.metadata(path)
             tree = getattr(getattr(found, "item_metadata", None), "tree", None)
             if tree is None:
@@ -402,7 +307,7 @@ def _read_arrays(path: str, template: Any, partial: bool = False) -> Any:
     arrays, _ = named(template)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, arrays)
     try:
-        with _contained():
+        with orbax_reports.contained():
             if partial:
                 with ocp.PyTreeCheckpointer() as ckpt:
                     restore_args = jax.tree.map(lambda a: ocp.ArrayRestoreArgs(restore_type=np.ndarray,
@@ -413,6 +318,7 @@ def _read_arrays(path: str, template: Any, partial: bool = False) -> Any:
                 with ocp.StandardCheckpointer() as ckpt:
                     restored = ckpt.restore(path, abstract)
     except Exception as err:
+        orbax_reports.after_failure()   # a failed read can leave reads pending that report later
         raise UnreadableCheckpoint(path, reason(err)) from None
     restored = _flat(restored)
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)

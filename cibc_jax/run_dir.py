@@ -132,9 +132,10 @@ class RunDir:
         """(iteration, path) of every complete checkpoint, oldest first."""
         return ck.listing(self.checkpoint_dir)
 
-    def remove_unfinished_checkpoints(self) -> list[str]:
-        """Remove the folders of saves that did not end (a kill, a full disk); returns their names."""
-        return ck.remove_unfinished(self.checkpoint_dir)
+    def recover_interrupted_checkpoints(self) -> list[str]:
+        """Resolve the folders of saves that did not end (a kill, a full disk) to each iteration's
+        newest whole copy (`checkpoints.recover_interrupted`); one line per iteration touched."""
+        return ck.recover_interrupted(self.checkpoint_dir)
 
     def save(self, tree: Any, iteration: int, meta: dict, keep: int) -> str:
         """Write `tree` as the checkpoint of `iteration`, atomically; keep the newest `keep`."""

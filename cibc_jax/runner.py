@@ -245,10 +245,9 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     for note in schedule.notes:
         say(f"note: {note}")
     layout = _layout(cfg, schedule, env)
-    left = run.remove_unfinished_checkpoints()
-    if left:
-        say(f"note: removed {len(left)} unfinished checkpoint folder(s) of a save that did not end "
-            f"(a kill or a full disk): {', '.join(left)}")
+    recovered = run.recover_interrupted_checkpoints()
+    if recovered:
+        say("note: checkpoint saves that did not end (a kill or a full disk): " + "; ".join(recovered))
     carry, checkpoint = _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say)
     carry, compiled, reset_stats = _compile(cfg, agent, used, env, layout, carry, say)
     host = _Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress, stop_after_iterations)

@@ -76,14 +76,18 @@ def test_a_save_that_fills_the_disk_leaves_no_partial_folder_and_no_noise(monkey
     assert "Traceback" not in captured.err and "Event loop" not in captured.err
 
 
-def test_unfinished_folders_are_found_and_removed(tmp_path):
+def test_what_interrupted_saves_leave_resolves_to_the_newest_whole_copy(tmp_path):
+    """Unfinished folders go; an .old with no iter_N is restored, not deleted (checkpoint_files)."""
     directory = tmp_path / "checkpoints"
     for name in ("iter_000000032", "iter_000000064.tmp", "iter_000000064.tmp.orbax-checkpoint-tmp-9",
                  "iter_000000096.old", "iter_000000032.unreadable"):
         (directory / name).mkdir(parents=True)
-    assert checkpoints.remove_unfinished(str(directory)) == [
-        "iter_000000064.tmp", "iter_000000064.tmp.orbax-checkpoint-tmp-9", "iter_000000096.old"]
-    assert sorted(os.listdir(directory)) == ["iter_000000032", "iter_000000032.unreadable"]
+    lines = checkpoints.recover_interrupted(str(directory))
+    assert lines == ["iteration 64: no whole copy; removed iter_000000064.tmp.orbax-checkpoint-tmp-9, "
+                     "iter_000000064.tmp (unfinished)",
+                     "iteration 96: kept its previous save (.old) as iter_000000096"]
+    assert sorted(os.listdir(directory)) == ["iter_000000032", "iter_000000032.unreadable", "iter_000000096"]
+    assert checkpoints.recover_interrupted(str(directory)) == []
 
 
 def test_too_little_room_for_the_checkpoints_is_one_line_before_anything_is_written(monkeypatch, tmp_path):

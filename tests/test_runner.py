@@ -456,7 +456,9 @@ def test_a_full_disk_stops_in_one_line_and_a_resume_after_freeing_space_continue
         subprocess.run(["mount", "-o", "remount,size=300m", disk], check=True)
         second = _cli("--resume", out, "--no-progress")
         assert second.returncode == 0, second.stderr[-3000:]
-        assert "note: removed 1 unfinished checkpoint folder(s)" in second.stderr
+        notes = [line for line in second.stderr.splitlines() if "checkpoint saves that did not end" in line]
+        assert len(notes) == 1 and "iteration 96: no whole copy; removed iter_000000096.tmp.orbax-checkpoint-tmp-1" \
+            in notes[0]
         assert "Attempted to create temporary directory" not in second.stderr and "Traceback" not in second.stderr
         assert as_logged(rd.read_rows(out)) == as_logged(full.rows)
 

@@ -1,0 +1,140 @@
+"""A checkpoint's files: their sizes and CRC-32 sums, the check against them, and what an
+interrupted save leaves behind.
+
+A save writes `iter_N.tmp` (orbax's arrays, then meta.json with every file's size and CRC-32);
+where `iter_N` already exists (the same iteration again: a stop, then the run's end) it renames
+`iter_N` to `iter_N.old`, then `iter_N.tmp` to `iter_N`, then removes `iter_N.old`. A kill can
+fall between any two of these steps. `recover_interrupted` resolves each iteration's folders to the
+newest whole copy: a `.tmp` whose meta.json and file sums verify (its write had finished), else
+`iter_N`, else `.old` (the previous save of that iteration). Only folders that no resume could
+use are removed: a `.tmp` that does not verify, orbax's own temporaries, and copies that a newer
+whole copy of the same iteration replaces.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import zlib
+
+PREFIX = "iter_"
+META = "meta.json"
+_FOLDER = re.compile(rf"^{PREFIX}(\d+)(\.tmp|\.old|\.tmp\.orbax-checkpoint-tmp.*|\.orbax-checkpoint-tmp.*)?$")
+
+
+class DamagedFiles(ValueError):
+    """A checkpoint's files do not match its meta.json (the message names the file)."""
+
+
+def crc32(path: str, chunk: int = 1 << 24) -> int:
+    """CRC-32 of a file's bytes (zlib's: about 3 GB/s on one core)."""
+    value = 0
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(chunk)
+            if not block:
+                return value
+            value = zlib.crc32(block, value)
+
+
+def file_sums(path: str) -> dict:
+    """Every file under a checkpoint but meta.json: relative path -> {"bytes", "crc32"}."""
+    sums = {}
+    for here, _, files in os.walk(path):
+        for name in files:
+            full = os.path.join(here, name)
+            rel = os.path.relpath(full, path)
+            if rel != META:
+                sums[rel] = {"bytes": os.path.getsize(full), "crc32": crc32(full)}
+    return sums
+
+
+def read_meta(path: str) -> dict:
+    """The checkpoint's meta.json as a dict (OSError or ValueError where it is not one)."""
+    with open(os.path.join(path, META)) as f:
+        meta = json.load(f)
+    if not isinstance(meta, dict):
+        raise ValueError("not a JSON object")
+    return meta
+
+
+def check_files(path: str, meta: dict) -> None:
+    """Every file meta.json lists is there, at its size, with its CRC-32 (DamagedFiles naming the
+    first that is not); sizes first, so that a truncated file is found without reading the rest.
+    Checkpoints written before 2026-12-17 list no files and pass unchecked."""
+    listed = meta.get("files", {})
+    for rel, want in sorted(listed.items()):
+        full = os.path.join(path, rel)
+        if not os.path.isfile(full):
+            raise DamagedFiles(f"{rel} is missing")
+        actual = os.path.getsize(full)
+        if actual != want["bytes"]:
+            raise DamagedFiles(f"{rel} has {actual:,} bytes of {want['bytes']:,}")
+    for rel, want in sorted(listed.items()):
+        if crc32(os.path.join(path, rel)) != want["crc32"]:
+            raise DamagedFiles(f"{rel} has changed since it was written (its CRC-32 differs)")
+
+
+def verifies(path: str) -> bool:
+    """Whether `path` is a finished save: a meta.json that lists files, and every file matching it."""
+    try:
+        meta = read_meta(path)
+        if not meta.get("files"):
+            return False
+        check_files(path, meta)
+        return True
+    except (OSError, ValueError):
+        return False
+
+
+def leftovers(directory: str) -> dict[int, dict[str, str]]:
+    """Per iteration, the folders of `directory` that are not plain `iter_N` alone: kind ("final",
+    "tmp", "old", "orbax") -> path (orbax's may be several: "orbax:NAME")."""
+    if not os.path.isdir(directory):
+        return {}
+    found: dict[int, dict[str, str]] = {}
+    for name in sorted(os.listdir(directory)):
+        m = _FOLDER.match(name)
+        if not m or not os.path.isdir(os.path.join(directory, name)):
+            continue
+        suffix = m.group(2) or ""
+        kind = {"": "final", ".tmp": "tmp", ".old": "old"}.get(suffix, f"orbax:{name}")
+        found.setdefault(int(m.group(1)), {})[kind] = os.path.join(directory, name)
+    return {it: kinds for it, kinds in found.items() if set(kinds) != {"final"}}
+
+
+def recover_interrupted(directory: str) -> list[str]:
+    """Resolve what interrupted saves left in `directory` (see the module docstring); returns one
+    line per iteration that had leftovers, saying what was kept and what was removed."""
+    lines = []
+    for it, kinds in sorted(leftovers(directory).items()):
+        final = os.path.join(directory, f"{PREFIX}{it:09d}")
+        removed = [os.path.basename(p) for k, p in kinds.items() if k.startswith("orbax:")]
+        for k, p in kinds.items():
+            if k.startswith("orbax:"):
+                shutil.rmtree(p, ignore_errors=True)
+        tmp, old, has_final = kinds.get("tmp"), kinds.get("old"), "final" in kinds
+        if tmp and verifies(tmp):
+            if has_final:
+                shutil.rmtree(final)
+                removed.append(f"{os.path.basename(final)} (an older save of it)")
+            os.replace(tmp, final)
+            kept = f"its finished save (.tmp verified) as {os.path.basename(final)}"
+        elif has_final:
+            kept = os.path.basename(final)
+        elif old:
+            os.replace(old, final)
+            old = None
+            kept = f"its previous save (.old) as {os.path.basename(final)}"
+        else:
+            kept = None
+        if tmp and os.path.exists(tmp):
+            shutil.rmtree(tmp, ignore_errors=True)
+            removed.append(f"{os.path.basename(tmp)} (unfinished)")
+        if old and os.path.exists(old):
+            shutil.rmtree(old, ignore_errors=True)
+            removed.append(f"{os.path.basename(old)} (replaced by a newer whole copy)")
+        said = f"kept {kept}" if kept else "no whole copy"
+        lines.append(f"iteration {it}: {said}" + (f"; removed {', '.join(removed)}" if removed else ""))
+    return lines
