@@ -27,7 +27,8 @@ help:
 $(STAMP): pyproject.toml constraints.txt constraints-py311.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[dev]'
+	@# setuptools warns of every editable install at length (a BuildBackendWarning, a UserWarning): not for us.
+	PYTHONWARNINGS=ignore::UserWarning $(PY) -m pip install -q -c $(CONSTRAINTS) -e '.[dev]'
 	@$(PY) -c 'import sys, jax; print("installed: Python", sys.version.split()[0], "jax", jax.__version__)'
 	@touch $(STAMP)
 

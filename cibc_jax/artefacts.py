@@ -36,6 +36,20 @@ def band_label(seeds: int) -> str:
 
 
 BAND_COLOURS = ("gray", "tab:brown", "tab:olive")   # published references, each its own shade
+MIN_Y_SPAN = 100.0   # returns: a flat curve (327 to 329) is drawn flat, not across the whole height
+
+
+def y_limits(low: float, high: float, span: float = MIN_Y_SPAN, bounds=RETURN_RANGE) -> tuple[float, float]:
+    """(low, high) widened about its middle to at least `span`, moved inside `bounds` where it fits."""
+    if high - low >= span:
+        return low, high
+    middle = (low + high) / 2
+    low, high = middle - span / 2, middle + span / 2
+    if low < bounds[0]:
+        low, high = bounds[0], bounds[0] + span
+    elif high > bounds[1]:
+        low, high = bounds[1] - span, bounds[1]
+    return low, high
 
 
 def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None = None, title: str = "",
@@ -86,6 +100,7 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
         ax.axhline(value, linestyle="--", color="gray", linewidth=1)
         ax.annotate(label, (0, value), xycoords=("axes fraction", "data"), fontsize=7, color="gray",
                     xytext=(4, 3), textcoords="offset points")
+    ax.set_ylim(*y_limits(*ax.get_ylim()))
     ax.set_xlabel("env frames")
     ax.set_ylabel("eval return")
     band = band_label(seed_counts.pop()) if len(seed_counts) == 1 else f"mean ± 95% CI over seeds ({CI_METHOD})"

@@ -277,7 +277,12 @@ def main(argv=None) -> int:
             print(f"stopped by {result.stopped} before the first chunk; nothing to resume: run the same command "
                   f"again to start (the directory {result.out} holds no checkpoint)", file=sys.stderr)
         import signal
-        return stopping.exit_code(int(getattr(signal, result.stopped)))
+        code = stopping.exit_code(int(getattr(signal, result.stopped)))
+        if result.abandoned:   # the build or compile still runs in its thread: leave without XLA's teardown
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+        return code
     evals = [r for r in result.rows if r["kind"] == "eval"]
     if result.complete and evals:
         print(f"final eval return per seed: {evals[-1]['eval_return']}  (run directory: {result.out})")

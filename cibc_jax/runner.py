@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cibc_jax import artefacts, diskfull, envs, extend, loop, programs, replay, seeds, stopping, timeleft
+from cibc_jax import artefacts, checkpoint_size, diskfull, envs, extend, loop, programs, replay, seeds, stopping, timeleft
 from cibc_jax import tensorboard as tb
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import check_agent, make_agent
@@ -37,6 +37,7 @@ class TrainResult:
     complete: bool        # every frame trained and every evaluation logged
     frames: int           # frames per seed trained so far
     checkpoint: str | None  # the newest checkpoint
+    abandoned: bool = False  # stopped while building or compiling: that work still runs in a daemon thread
 
 
 def check_replay_fits(cfg: TrainConfig, env: envs.Env, devices: list) -> None:
@@ -92,16 +93,40 @@ def train_row(stats, iteration: int, schedule: Schedule, seconds: float, frames_
     return row
 
 
-def check_finite(stats, checkpoint: str | None) -> None:
-    """Stop on NaN/inf in the physics or in a summed metric (a part that did not run sums to 0)."""
-    where = f"; the newest checkpoint is {checkpoint}" if checkpoint else ""
+NAN_CAUSES = ("likely causes, in order: a learning rate too high (the --*-lr flags), then bfloat16 compute "
+              "(run without --bf16 to check)")
+LAST_METRICS = 4   # how many of the last finite train row's metrics the NaN line names
+
+
+def last_finite(rows: list[dict]) -> str:
+    """'the last finite train row (frames N): name value, ...' of the newest train row whose metrics
+    are all finite, or '' where there is none."""
+    for row in reversed(rows or []):
+        if row.get("kind") != "train":
+            continue
+        metrics = {k: v for k, v in row.items() if k.endswith("_loss") or k in ("q_mean", "alpha", "entropy")}
+        values = {k: np.asarray([np.nan if x is None else x for x in np.atleast_1d(v)], float)
+                  for k, v in metrics.items() if v is not None}
+        if values and all(np.isfinite(v).all() for v in values.values()):
+            shown = ", ".join(f"{k} {np.mean(v):.3g}" for k, v in list(values.items())[:LAST_METRICS])
+            return f"the last finite train row (frames {row['frames']}): {shown}"
+    return ""
+
+
+def check_finite(stats, checkpoint: str | None, rows: list[dict] | None = None) -> None:
+    """Stop on NaN/inf in the physics or in a summed metric (a part that did not run sums to 0), in one
+    line: where, the likely causes, the last finite train row's metrics and the newest checkpoint."""
+    last = last_finite(rows)
+    tail = (f"; {NAN_CAUSES}" + (f"; {last}" if last else "")
+            + (f"; the newest checkpoint is {checkpoint}" if checkpoint else ""))
     finite = np.asarray(stats.physics_finite).reshape(-1)
     if not finite.all():
-        raise TrainingError(f"NaN in the physics state of seed(s) {np.flatnonzero(~finite).tolist()}{where}")
+        raise TrainingError(f"NaN in the physics state of seed(s) {np.flatnonzero(~finite).tolist()} (the agent's "
+                            f"actions were NaN: it diverged){tail}")
     for name, total in sorted(stats.metric_sums.items()):
         bad = np.flatnonzero(~np.isfinite(np.asarray(total, float)))
         if bad.size:
-            raise TrainingError(f"NaN in {name} (seeds {bad.tolist()}){where}")
+            raise TrainingError(f"NaN in {name} (seeds {bad.tolist()}){tail}")
 
 
 def _say(message: str) -> None:
@@ -138,23 +163,33 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
 
 
 def checkpoint_room(cfg: TrainConfig, agent, env: envs.Env, run: rd.RunDir, schedule: Schedule, used,
-                    ignore_disk_space: bool = False) -> str:
+                    ignore_disk_space: bool = False, replacing: bool = False, carry=None) -> str:
     """The checkpoints' estimate against the free space under the run directory, as the line a run
-    says first; ConfigError (one line, before anything is written) where the newest `keep` and one
-    being written cannot fit, unless `ignore_disk_space`. A checkpoint is the whole carry (the
-    replay buffers, mostly), from its shapes (nothing is built)."""
-    shapes = init_program(cfg, agent, env, _layout(cfg, schedule, env), used).eval_shape()
-    each = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(shapes))
-    have = len(run.checkpoints())
+    says before it writes anything; ConfigError (one line) where the newest `keep` and one being
+    written cannot fit, unless `ignore_disk_space`. A checkpoint's size is `checkpoint_size.estimate`
+    of the run's fresh `carry` (built here where not given) with its replay buffers as full as the
+    run's end leaves them. `replacing`: the run there is to be removed (--overwrite), so its
+    checkpoints count as none and its bytes as free."""
+    if carry is None:
+        carry = fresh_carry(cfg, agent, env, _layout(cfg, schedule, env), used)
+    each = checkpoint_size.estimate(carry, schedule.total_iterations)
+    have = 0 if replacing else len(run.checkpoints())
     need = each * max(0, cfg.keep_checkpoints + 1 - have)
-    free = diskfull.free_bytes(run.path)
-    line = (f"checkpoints: up to {diskfull.human(each)} each (full replay buffers), keeping {cfg.keep_checkpoints}; "
+    free = diskfull.free_bytes(run.path) + (_tree_bytes(run.path) if replacing else 0)
+    line = (f"checkpoints: about {diskfull.human(each)} each (compressed; the replay buffers as full as the "
+            f"run leaves them), keeping {cfg.keep_checkpoints}; "
             f"{diskfull.human(free)} free under {run.path}")
     if need > free and not ignore_disk_space:
         raise ConfigError(f"{line}: the checkpoints may need {diskfull.human(need)} more (the newest "
                           f"{cfg.keep_checkpoints} and one being written); free space, lower --keep-checkpoints "
                           f"or --replay-capacity, or pass --ignore-disk-space to run anyway")
     return line
+
+
+def _tree_bytes(path: str) -> int:
+    """Bytes of the files under `path` (what removing it frees)."""
+    return sum(os.path.getsize(os.path.join(here, f)) for here, _, files in os.walk(path) for f in files
+               if not os.path.islink(os.path.join(here, f)))
 
 
 def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progress: bool = True,
@@ -175,27 +210,38 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     """
     agent = agent or make_agent(cfg)
     used, run, schedule, env = prepare(cfg, out, agent, resume, devices, overwrite)
+    if used[0].platform == "cpu":
+        say("note: no accelerator found, running on CPU; this is slow (shorten the run with --frames)")
+    say("building the agents, replay buffers and envs...")
+    # The fresh carry: the room check's sample and the run's start (or a restore's template). Nothing is written.
+    fresh = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, _layout(cfg, schedule, env), used))
     if overwrite and run.exists():
+        # Every check first (a refusal leaves the old run as it was), then the old run goes.
+        room = checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, replacing=True, carry=fresh)
         run.lock()  # no other process may be using what is about to go
         run.unlock()
         shutil.rmtree(run.path)
-    created = not os.path.isdir(run.path)
-    run.create()   # a directory that cannot be made says so first; the room is measured where it is
-    try:
-        say(checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space))
-    except ConfigError:
-        if created:
-            shutil.rmtree(run.path, ignore_errors=True)   # refused: nothing of this run stays
-        raise
+        run.create()
+        say(room)
+    else:
+        created = not os.path.isdir(run.path)
+        run.create()   # a directory that cannot be made says so first; the room is measured where it is
+        try:
+            say(checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, carry=fresh))
+        except ConfigError:
+            if created:
+                shutil.rmtree(run.path, ignore_errors=True)   # refused: nothing of this run stays
+            raise
     run.lock()
     try:
         return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
-                             tensorboard)
+                             tensorboard, fresh)
     finally:
         run.unlock()
 
 
-def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say, tensorboard):
+def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say, tensorboard,
+                  fresh=None):
     events = None
     if tensorboard and tb.available():
         with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb")):
@@ -205,7 +251,7 @@ def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_a
     try:
         with stopping.StopRequests() as stop:
             return _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress,
-                                            stop_after_iterations, say, stop, events)
+                                            stop_after_iterations, say, stop, events, fresh)
     finally:
         if events is not None:
             events.close()
@@ -239,19 +285,29 @@ def fresh_carry(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, use
 
 
 def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
-                             stop, events=None):
+                             stop, events=None, fresh=None):
     """A run's whole life, as named steps: prepare or restore the carry, compile the chunk, run chunks
     until the end, a stop or `stop_after_iterations`, then the final artefacts."""
     for note in schedule.notes:
         say(f"note: {note}")
+    for warning in schedule.warnings:
+        say(f"warning: {warning}")
     layout = _layout(cfg, schedule, env)
     recovered = run.recover_interrupted_checkpoints()
     if recovered:
         say("note: checkpoint saves that did not end (a kill or a full disk): " + "; ".join(recovered))
-    carry, checkpoint = _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say)
-    carry, compiled, reset_stats = _compile(cfg, agent, used, env, layout, carry, say)
+    try:
+        stop.message = None   # a stop now is final at once: the CLI's stop line is the only one
+        carry, checkpoint = _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say, stop, fresh)
+        carry, compiled, reset_stats = _compile(cfg, agent, used, env, layout, carry, say, stop)
+    except stopping.Abandoned:   # a stop during the build or the compile: nothing ran, nothing to save
+        newest = run.checkpoints()[-1] if resume and run.checkpoints() else (0, None)
+        return TrainResult(out=run.path, rows=[], stopped=stop.name, complete=False,
+                           frames=schedule.frames(newest[0]), checkpoint=newest[1], abandoned=True)
+    finally:
+        stop.message = stopping.StopRequests.MESSAGE
     host = _Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress, stop_after_iterations)
-    if stop.requested:  # during the build or the compile: nothing ran
+    if stop.requested:  # between the build and the first chunk: nothing ran
         return host.result(complete=False)
     try:
         while host.chunk(compiled, reset_stats):
@@ -263,23 +319,22 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
             _final_artefacts(cfg, agent, env, host.carry, run)
         if events is not None and os.path.isfile(run.file(rd.TRANSFER)):
             from PIL import Image
-            events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
-                         schedule.frames(host.iteration))
+            with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb")):
+                events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
+                             schedule.frames(host.iteration))
     return host.result()
 
 
-def _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say):
+def _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say, stop=None, fresh=None):
     """(the carry the run continues from, its checkpoint or None): the fresh carry, or the newest intact
     checkpoint (a shorter run's, extended to this one's layout), its later rows set aside."""
     if not resume or not os.path.isfile(run.file(rd.CONFIG)):
         run.write_config(cfg)
-    if used[0].platform == "cpu":
-        say("note: no accelerator found, running on CPU; this is slow (shorten the run with --frames)")
-    say("building the agents, replay buffers and envs...")
     saved = run.read_config() if resume and os.path.isfile(run.file(rd.CONFIG)) else cfg
     if saved != cfg and not run.started():
         run.write_config(cfg)  # nothing to continue from: the longer run starts afresh
-    carry = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, layout, used))
+    carry = fresh if fresh is not None else stopping.in_thread(lambda: fresh_carry(cfg, agent, env, layout, used),
+                                                              stop=stop)
     if not (run.started() and resume):
         if resume:
             say(f"note: {run.path} has no checkpoint yet; starting from the beginning")
@@ -313,7 +368,7 @@ def _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, sa
     return carry, checkpoint
 
 
-def _compile(cfg, agent, used, env, layout, carry, say):
+def _compile(cfg, agent, used, env, layout, carry, say, stop=None):
     """(the carry placed on the devices, the compiled chunk, the statistics reset) for this run."""
     from jax.sharding import PartitionSpec
     carry = jax.device_put(carry, seeds.seed_shardings(carry, used))
@@ -326,7 +381,7 @@ def _compile(cfg, agent, used, env, layout, carry, say):
     t0 = time.perf_counter()
     compiled = programs.cached("chunk", _program_key(cfg, agent, layout, used) + (programs.avals(carry),),
                                lambda: stopping.in_thread(
-                                   lambda: chunk_fn.lower(carry, jnp.int32(1), jnp.bool_(True)).compile()))
+                                   lambda: chunk_fn.lower(carry, jnp.int32(1), jnp.bool_(True)).compile(), stop=stop))
     say(f"compiled in {time.perf_counter() - t0:.0f} s")
     return carry, compiled, reset_stats
 
@@ -441,9 +496,10 @@ class _Host:
                          **{f"eval_return_color_{name}": _jsonable(shifted[:, index, m])
                             for m, name in enumerate(self.cfg.eval_colors)}})
             self.logged.add(int(index))
-            self.last_eval = float(np.nanmean(results[:, index]))
+            self.last_eval = (float(np.nanmean(results[:, index])), s.frames(at))
             if self.events is not None and int(np.asarray(_to_host(carry.evals.video_index))[0]) == int(index):
-                self.events.episode(np.asarray(_to_host(carry.evals.video))[0], s.frames(at))
+                with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb")):
+                    self.events.episode(np.asarray(_to_host(carry.evals.video))[0], s.frames(at))
         return rows
 
     def _log_rows(self, training: bool, reset_stats) -> None:
@@ -455,7 +511,7 @@ class _Host:
             row = train_row(stats, self.iteration, self.schedule, now - self.interval_start,
                             (self.iteration - self.interval_iteration) * self.schedule.frames_per_iteration)
             row["device"] = self.device_label
-            check_finite(stats, self.checkpoint)
+            check_finite(stats, self.checkpoint, self.rows)
             new_rows.insert(0, row)
             self.carry = reset_stats(self.carry)
             self.interval_start, self.interval_iteration = now, self.iteration

@@ -24,6 +24,7 @@ class Schedule:
     checkpoint_iterations: tuple    # after which iterations a checkpoint is due (the last is the end)
     updates_per_iteration: Fraction  # per seed: num_envs x updates_per_step, exactly
     notes: tuple = ()
+    warnings: tuple = ()             # what makes the run not do what its user most likely wants
 
     def frames(self, iteration: int) -> int:
         return iteration * self.frames_per_iteration
@@ -84,7 +85,13 @@ def make_schedule(cfg: TrainConfig) -> Schedule:
         notes.append(f"--updates-per-step {cfg.updates_per_step} runs as {rate} (the nearest fraction with a "
                      f"denominator of at most 1000)")
     updates = rate * cfg.num_envs
+    warnings = []
+    agent_steps = total * cfg.num_envs
+    if agent_steps <= cfg.init_steps:
+        warnings.append(f"this run trains nothing: its {agent_steps} agent steps per seed (--frames {cfg.frames} / "
+                        f"action repeat {cfg.resolved_action_repeat}) do not exceed the {cfg.init_steps} of random "
+                        f"warm-up; lower --init-steps or raise --frames")
     return Schedule(frames_per_iteration=per_iteration, total_iterations=total,
                     eval_iterations=(0,) + tuple(_points(cfg.eval_every, per_iteration, total)),
                     checkpoint_iterations=tuple(_points(cfg.ckpt_every, per_iteration, total)),
-                    updates_per_iteration=updates, notes=tuple(notes))
+                    updates_per_iteration=updates, notes=tuple(notes), warnings=tuple(warnings))

@@ -23,7 +23,9 @@ class StopNow(KeyboardInterrupt):
 class StopRequests:
     """Context manager: installs the handlers and remembers the first signal."""
 
-    def __init__(self, message: str = "stopping after this chunk; press Ctrl-C again to stop at once"):
+    MESSAGE = "stopping after this chunk; press Ctrl-C again to stop at once"
+
+    def __init__(self, message: str | None = MESSAGE):
         self.signum: int | None = None
         self.message = message
         self._old = {}
@@ -40,7 +42,8 @@ class StopRequests:
         if self.signum is not None:
             raise StopNow(signum)
         self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: {self.message}", file=sys.stderr, flush=True)
+        if self.message:   # None: the caller says the one line itself
+            print(f"\n{signal.Signals(signum).name}: {self.message}", file=sys.stderr, flush=True)
 
     def __enter__(self):
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -74,11 +77,16 @@ def exit_code(signum: int | None) -> int:
     return 128 + int(signum) if signum else 0
 
 
-def in_thread(fn, *args, poll_seconds: float = 0.05):
+class Abandoned(Exception):
+    """A stop was asked for while `in_thread` waited: the work is left to its (daemon) thread."""
+
+
+def in_thread(fn, *args, poll_seconds: float = 0.05, stop: "StopRequests | None" = None):
     """`fn(*args)` in a worker thread while this (main) thread keeps answering signals.
 
-    For the long blocking calls before the first chunk (building the carry, compiling): a
-    second signal raises `StopNow` here at once; the worker is a daemon and dies with the process.
+    For the long blocking calls before the first chunk (building the carry, compiling): nothing has
+    run yet, so a stop asked of `stop` (the first signal) raises `Abandoned` here within
+    `poll_seconds`, and a second signal `StopNow`; the worker is a daemon and dies with the process.
     """
     import threading
 
@@ -94,6 +102,8 @@ def in_thread(fn, *args, poll_seconds: float = 0.05):
     thread.start()
     while thread.is_alive():
         thread.join(poll_seconds)
+        if stop is not None and stop.requested and thread.is_alive():
+            raise Abandoned(stop.name)
     if "error" in box:
         raise box["error"]
     return box["value"]

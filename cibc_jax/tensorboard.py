@@ -11,7 +11,6 @@ writes no events).
 from __future__ import annotations
 
 import os
-import threading
 
 import numpy as np
 
@@ -27,24 +26,38 @@ def available() -> bool:
 
 
 class EventWriter:
-    """Per-seed `tensorboardX.SummaryWriter`s under `RUN/tb/`.
+    """Per-seed `tensorboardX.SummaryWriter`s under `RUN/tb/`, each made at its first event (so a
+    resumed run that logs nothing new leaves no empty event file).
 
-    tensorboardX writes from its own threads; an error there (a full disk) would print a traceback
-    and stop that thread's writes. It is caught instead and raised by the next `rows` or `image`
-    call, in the caller's thread (where `diskfull.writing` turns it into one line)."""
+    tensorboardX writes from its own thread; an error there (a full disk) would print a traceback
+    and stop that thread's writes. Each writer's file writer is wrapped so that the error is caught
+    in that thread and raised by the next `rows` or `image` call, in the caller's thread (where
+    `diskfull.writing` turns it into one line). Nothing process-wide (`threading.excepthook`) changes."""
 
     def __init__(self, run_path: str, seeds: int):
-        from tensorboardX import SummaryWriter
-        self.failure = None
-        self._hook = threading.excepthook
-        threading.excepthook = self._caught
-        self.writers = [SummaryWriter(os.path.join(run_path, "tb", f"seed_{s}"), flush_secs=30) for s in range(seeds)]
+        import tensorboardX  # noqa: F401  (fails here, not at the first row, where it is missing)
+        self.run_path, self.failure = run_path, None
+        self.writers: list = [None] * seeds
 
-    def _caught(self, args) -> None:
-        if type(args.thread).__module__.startswith("tensorboardX"):
-            self.failure = self.failure or args.exc_value
-        else:
-            self._hook(args)
+    def _writer(self, seed: int):
+        if self.writers[seed] is None:
+            from tensorboardX import SummaryWriter
+            writer = SummaryWriter(os.path.join(self.run_path, "tb", f"seed_{seed}"), flush_secs=30)
+            self._guard(writer.file_writer.event_writer._ev_writer)
+            self.writers[seed] = writer
+        return self.writers[seed]
+
+    def _guard(self, events_writer) -> None:
+        """The writer thread's calls (`write_event`, `flush`) keep their first error for the caller."""
+        for name in ("write_event", "flush"):
+            method = getattr(events_writer, name)
+
+            def guarded(*args, _method=method, **kwargs):
+                try:
+                    return _method(*args, **kwargs)
+                except Exception as err:   # in tensorboardX's thread: kept, raised in ours
+                    self.failure = self.failure or err
+            setattr(events_writer, name, guarded)
 
     def _raise_failure(self) -> None:
         if self.failure is not None:
@@ -59,14 +72,14 @@ class EventWriter:
                     continue
                 tag = ("eval/" + name[len("eval_"):] if name.startswith("eval_return") else f"{row['kind']}/{name}")
                 values = value if isinstance(value, list) else [value] * len(self.writers)
-                for writer, v in zip(self.writers, values):
+                for seed, v in enumerate(values[:len(self.writers)]):
                     if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v):
-                        writer.add_scalar(tag, float(v), step)
+                        self._writer(seed).add_scalar(tag, float(v), step)
 
     def image(self, tag: str, image: np.ndarray, frames: int) -> None:
         """An (H, W, 3) uint8 image in seed 0's events."""
         self._raise_failure()
-        self.writers[0].add_image(tag, np.asarray(image), int(frames), dataformats="HWC")
+        self._writer(0).add_image(tag, np.asarray(image), int(frames), dataformats="HWC")
 
     def episode(self, video: np.ndarray, frames: int, shown: int = 8) -> None:
         """`shown` evenly spaced frames of an episode (T, H, W, 3), side by side."""
@@ -76,12 +89,11 @@ class EventWriter:
 
     def close(self) -> None:
         """Close every writer; after a failure (a full disk) their last flushes fail quietly."""
-        try:
-            for writer in self.writers:
-                try:
-                    writer.close()
-                except OSError:
-                    if self.failure is None:
-                        raise
-        finally:
-            threading.excepthook = self._hook
+        for writer in self.writers:
+            if writer is None:
+                continue
+            try:
+                writer.close()
+            except OSError:
+                if self.failure is None:
+                    raise

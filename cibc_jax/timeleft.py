@@ -29,15 +29,16 @@ class Bar:
             self.bar = tqdm(total=total, initial=initial, unit="frame", dynamic_ncols=True, file=sys.stderr,
                             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
 
-    def update(self, frames: int, fps: float | None, last_eval: float | None, phase: str,
+    def update(self, frames: int, fps: float | None, last_eval: tuple[float, int] | None, phase: str,
                left_seconds: float | None = None):
+        """Advance by `frames`; `last_eval` is (the newest evaluation's mean return, its frame)."""
         if self.bar is None:
             return
         post = {"phase": phase}
         if fps:
             post["fps/seed"] = f"{fps:.3g}"
         if last_eval is not None:
-            post["eval"] = f"{last_eval:.0f}"
+            post["eval"] = eval_label(*last_eval)
         post["left"] = "after warm-up" if phase == "warm-up" else (
             clock(left_seconds) if left_seconds is not None else "timing")
         self.bar.set_postfix(post)
@@ -46,6 +47,19 @@ class Bar:
     def close(self):
         if self.bar is not None:
             self.bar.close()
+
+
+def short_frames(frames: int) -> str:
+    """20000 -> '20k', 1500000 -> '1.5M', 512 -> '512'."""
+    for unit, size in (("M", 1_000_000), ("k", 1_000)):
+        if frames >= size:
+            return f"{frames / size:.4g}{unit}"
+    return str(frames)
+
+
+def eval_label(mean_return: float, frames: int) -> str:
+    """The bar's evaluation: its mean return and the frame it was taken at, 'eval 489 @ 20k'."""
+    return f"{mean_return:.0f} @ {short_frames(int(frames))}"
 
 
 # Where no accelerator is found and the projection exceeds this, the run names CPU-sized flags.

@@ -51,6 +51,7 @@ quiet() { grep --line-buffered -v -i "failed to import warp" || true; }
 stamp() { echo "== $(date -u +%T) $*" | tee -a "$res/slot.log"; }
 [ $mode = owed ] && STEPS="owed ${slot_seconds}s" || : "${STEPS:=update train before stages drq}"
 stamp "slot start: $STEPS${SLOT_COMMIT:+ (commit $SLOT_COMMIT)}"
+[ -n "${SLOT_COMMIT:-}" ] || stamp "warning: SLOT_COMMIT is not set: this slot's records name no commit, so the owed list counts them as other code"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >> "$res/slot.log" 2>&1
 python3 -c 'import jax, flax, optax, mujoco; print("jax", jax.__version__, jax.devices()[0].device_kind,
 "flax", flax.__version__, "optax", optax.__version__, "mujoco", mujoco.__version__)' >> "$res/slot.log" 2>&1

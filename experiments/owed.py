@@ -17,6 +17,7 @@ import dataclasses
 import glob
 import json
 import os
+import shlex
 import sys
 import tomllib
 
@@ -75,54 +76,129 @@ def load(path: str = DEFAULT_OWED) -> Owed:
     return Owed(tuple(entries), bench, float(data.get("bench_seconds", 300)), float(data.get("margin", 0.15)))
 
 
+def _rows(path: str):
+    """The JSON objects of a metrics.jsonl, skipping lines that are not one (cut by a slot's end)."""
+    try:
+        with open(path) as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(row, dict):
+                    yield row
+    except OSError:
+        return
+
+
 def last_eval_frames(record_dir: str) -> tuple[int | None, int | None]:
-    """(the config's frames, the last evaluated frame) of a run record, None where absent."""
+    """(the config's frames, the last evaluated frame) of a run record, None where absent or malformed."""
     try:
         with open(os.path.join(record_dir, "config.json")) as f:
             frames = int(json.load(f)["frames"])
     except (OSError, ValueError, KeyError, TypeError):
         return None, None
     last = None
-    try:
-        with open(os.path.join(record_dir, "metrics.jsonl")) as f:
-            for line in f:
-                try:
-                    row = json.loads(line)
-                except ValueError:
-                    continue   # a line cut by the end of a slot
-                if row.get("kind") == "eval":
-                    last = max(last or 0, int(row["frames"]))
-    except OSError:
-        pass
+    for row in _rows(os.path.join(record_dir, "metrics.jsonl")):
+        if row.get("kind") != "eval":
+            continue
+        try:
+            last = max(last or 0, int(row["frames"]))
+        except (KeyError, TypeError, ValueError):
+            continue   # a malformed row says nothing
     return frames, last
 
 
-def is_done(entry: Entry, roots: list[str]) -> bool:
+# What a record must share with its entry's command to count as that entry's result.
+MATCHED = ("task", "agent", "cibc branches", "seeds", "frames", "eval_colors")
+
+
+def _train_config(argv: list[str]):
+    """The TrainConfig a `cibc_jax.train` command line starts (its per-agent defaults applied)."""
+    from cibc_jax import cli
+    return cli.config_from_flags(vars(cli.build_parser().parse_args(argv)))
+
+
+def _fields(cfg) -> dict:
+    return {"task": cfg.task, "agent": cfg.agent_name, "seeds": cfg.seeds, "frames": cfg.frames,
+            "cibc branches": None if cfg.cibc is None else (cfg.cibc.style, cfg.cibc.content),
+            "eval_colors": tuple(cfg.eval_colors)}
+
+
+def expected_fields(entry: Entry) -> dict | None:
+    """MATCHED's values of the run an entry's command starts (a `cibc_jax.train` command), or None
+    for another command (its record's own config is then taken as it is)."""
+    words = shlex.split(entry.command)
+    if "cibc_jax.train" not in words:
+        return None
+    try:
+        return _fields(_train_config(words[words.index("cibc_jax.train") + 1:]))
+    except (SystemExit, ValueError) as err:
+        raise OwedError(f"entry {entry.name}: its command is not a valid training command ({err})") from None
+
+
+def record_state(entry: Entry, path: str) -> str:
+    """'done', 'owed' (none, or cut short) or 'other code/config' (a finished record whose config is not
+    the command's, or whose source.json names no commit) of a run record at `path`."""
+    frames, last = last_eval_frames(path)
+    if frames is None or last is None or last < frames:
+        return "owed"
+    try:
+        with open(os.path.join(path, "source.json")) as f:
+            commit = json.load(f).get("commit")
+    except (OSError, ValueError, AttributeError):
+        commit = None
+    if not commit:
+        return "other code/config"
+    want = expected_fields(entry)
+    if want is None:
+        return "done"
+    try:
+        from cibc_jax.config import TrainConfig
+        with open(os.path.join(path, "config.json")) as f:
+            got = _fields(TrainConfig.from_dict(json.load(f)))
+    except (OSError, ValueError, TypeError, KeyError):
+        return "other code/config"
+    return "done" if got == want else "other code/config"
+
+
+def state(entry: Entry, roots: list[str]) -> str:
+    """The entry's state over every root: 'done' if any root holds its result, else 'other code/config'
+    where one holds a record that is not its result, else 'owed'."""
+    states = []
     for root in roots:
         path = os.path.join(root, entry.record)
         if entry.is_run:
-            frames, last = last_eval_frames(path)
-            if frames is not None and last is not None and last >= frames:
-                return True
-        elif glob.glob(path):
-            return True
-    return False
+            states.append(record_state(entry, path))
+        else:
+            states.append("done" if glob.glob(path) else "owed")
+    for s in ("done", "other code/config"):
+        if s in states:
+            return s
+    return "owed"
+
+
+def is_done(entry: Entry, roots: list[str]) -> bool:
+    return state(entry, roots) == "done"
 
 
 def plan(owed: Owed, seconds: float, roots: list[str], skip=()) -> list[tuple[Entry, str]]:
-    """Each entry with its fate in a slot of `seconds`: 'run', 'done', 'skipped' or 'does not fit'.
-    Runs are assumed to take their estimate; the slot re-plans after each with the time then left."""
+    """Each entry with its fate in a slot of `seconds`: 'run', 'done', 'skipped' or 'does not fit'; an
+    entry whose record holds another config or code gets ' (record: other code/config)' added (it is
+    owed). Runs are assumed to take their estimate; the slot re-plans after each with the time then left."""
     out, left = [], seconds
     for e in owed.entries:
+        now = state(e, roots)
+        note = " (record: other code/config)" if now == "other code/config" else ""
         if e.name in skip:
-            out.append((e, "skipped"))
-        elif is_done(e, roots):
+            out.append((e, "skipped" + note))
+        elif now == "done":
             out.append((e, "done"))
         elif e.seconds_needed(owed.margin) <= left:
-            out.append((e, "run"))
+            out.append((e, "run" + note))
             left -= e.seconds_needed(owed.margin)
         else:
-            out.append((e, "does not fit"))
+            out.append((e, "does not fit" + note))
     return out
 
 
@@ -143,9 +219,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         owed = load(args.owed)
+        return _answer(args, owed)
     except OwedError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+
+
+def _answer(args, owed: Owed) -> int:
     roots = args.root or ["."]
     if args.what == "bench":
         for name, limit, cmd in bench_limits(owed, args.seconds):
@@ -153,7 +233,7 @@ def main(argv=None) -> int:
         return 0
     if args.what == "next":
         for e, fate in plan(owed, args.seconds, roots, args.skip):
-            if fate == "run":
+            if fate.startswith("run"):
                 print(f"{e.name}\t{e.record}\t{'run' if e.is_run else 'other'}\t{e.command}")
                 break
         return 0

@@ -103,3 +103,15 @@ def test_plot_refuses_runs_of_different_tasks_unless_asked(tmp_path):
     mixed = subprocess.run([sys.executable, script, a, b, "--out", out, "--mixed-tasks"], capture_output=True,
                            text=True)
     assert mixed.returncode == 0 and os.path.exists(out), mixed.stderr
+
+
+def test_a_flat_curve_is_drawn_flat(tmp_path, monkeypatch):
+    """The y axis spans at least 100 (a return of 327 to 329 does not fill the height), inside 0..1000."""
+    assert artefacts.y_limits(327.0, 329.0) == (278.0, 378.0)
+    assert artefacts.y_limits(0.0, 3.0) == (0.0, 100.0) and artefacts.y_limits(990.0, 1000.0) == (900.0, 1000.0)
+    assert artefacts.y_limits(100.0, 700.0) == (100.0, 700.0)
+    drawn = _axes_of(monkeypatch)
+    flat = _run(str(tmp_path / "flat"), [(1000, [327.0, 328.0, 329.0]), (2000, [328.0, 328.5, 329.0])])
+    artefacts.plot_runs([flat], str(tmp_path / "flat.png"))
+    low, high = drawn[-1].get_ylim()
+    assert high - low >= 100.0 and low <= 327.0 and high >= 329.0

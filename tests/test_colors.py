@@ -303,6 +303,6 @@ def _check_parity(task: str):
 
 
 @pytest.mark.slow   # our 84 px render compiled per task and dm_control's renders: 10-30 s each
-@pytest.mark.parametrize("task", ["cartpole_swingup", "walker_walk", "reacher_easy", "quadruped_walk"])
+@pytest.mark.parametrize("task", ["cartpole_swingup", "walker_walk", "finger_spin", "reacher_easy", "quadruped_walk"])
 def test_shifted_frames_match_dm_control_as_the_default_ones_do(task):
     _check_parity(task)

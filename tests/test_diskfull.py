@@ -49,31 +49,73 @@ def test_writing_says_what_where_and_the_room_left(monkeypatch, tmp_path):
             raise KeyError("x")
 
 
-def test_a_save_that_fills_the_disk_leaves_no_partial_folder_and_no_noise(monkeypatch, tmp_path, capsys):
-    import logging
+# Run in its own process: a failed save keeps orbax's later reports filtered for the rest of it.
+FAILED_SAVE = r"""
+import asyncio, errno, gc, logging, os, sys, threading
+import numpy as np
+import orbax.checkpoint as ocp
+from cibc_jax import checkpoints, diskfull
+
+NO_SPACE = %r
+directory = sys.argv[1]
+tree = {"w": np.arange(6.0, dtype=np.float32)}
+checkpoints.save(directory, tree, 32, {"frames": 512}, keep=2)
+
+def orbax_error():   # an exception whose traceback runs through orbax's files, as its workers' do
+    namespace = {}
+    exec(compile("def fail():\n    raise ValueError(NO_SPACE)\n", "/site-packages/orbax/checkpoint/fake.py", "exec"),
+         {"NO_SPACE": NO_SPACE}, namespace)
+    try:
+        namespace["fail"]()
+    except ValueError as err:
+        return err
+
+def full(self, path, *args, **kwargs):   # orbax's reports of the fault, then TensorStore's status
+    os.makedirs(str(path) + ".orbax-checkpoint-tmp-1", exist_ok=True)
+    open(os.path.join(str(path) + ".orbax-checkpoint-tmp-1", "d"), "w").write("partial")
+    logging.getLogger("absl").error("orbax: writing failed at length")
+    worker = threading.Thread(target=lambda: (_ for _ in ()).throw(orbax_error()))
+    worker.start(); worker.join()
+    print("another thread's output during the save", flush=True)
+    raise orbax_error()
+ocp.StandardCheckpointer.save = full
+try:
+    checkpoints.save(directory, tree, 64, {"frames": 1024}, keep=2)
+except diskfull.WriteError as err:
+    print("line:", err, flush=True)
+print("listing:", sorted(os.listdir(directory)), flush=True)
+# Later, orbax's background write reports the fault again: dropped.
+logging.getLogger("asyncio").error("Task exception was never retrieved", exc_info=orbax_error())
+# Anything else still reaches stderr.
+threading.Thread(target=lambda: 1 / 0, name="unrelated").start()
+async def unrelated():
+    raise KeyError("an unrelated task")
+loop = asyncio.new_event_loop()
+loop.set_exception_handler(None)
+task = loop.create_task(unrelated())
+loop.run_until_complete(asyncio.sleep(0.01))
+del task
+gc.collect()
+logging.getLogger("asyncio").error("an unrelated asyncio error")
+""" % ORBAX_NO_SPACE
+
+
+def test_a_failed_save_leaves_no_partial_folder_and_quiets_orbax_alone(tmp_path):
+    """A save that fills the disk: one line, the intact checkpoint and nothing else left; orbax's
+    own reports (absl, its threads, asyncio's later one) dropped; another thread's output, an
+    unrelated thread's exception and unrelated asyncio errors still reach the terminal."""
+    import subprocess
     import sys
-
-    import orbax.checkpoint as ocp
-    # A failed save quiets orbax's later reports for the rest of the process: only for this test here.
-    monkeypatch.setattr(sys, "unraisablehook", sys.unraisablehook)
-    asyncio_log = logging.getLogger("asyncio")
-    monkeypatch.setattr(asyncio_log, "level", asyncio_log.level)
     directory = str(tmp_path / "checkpoints")
-    tree = {"w": np.arange(6.0, dtype=np.float32)}
-    first = checkpoints.save(directory, tree, 32, {"frames": 512}, keep=2)
-
-    def full(self, path, *args, **kwargs):   # as orbax fails: part of the data written, then TensorStore's status
-        os.makedirs(str(path) + ".orbax-checkpoint-tmp-1", exist_ok=True)
-        open(os.path.join(str(path) + ".orbax-checkpoint-tmp-1", "d"), "w").write("partial")
-        print("Traceback (most recent call last): ... RuntimeError: Event loop is closed", file=__import__("sys").stderr)
-        raise ValueError(ORBAX_NO_SPACE)
-    monkeypatch.setattr(ocp.StandardCheckpointer, "save", full)
-    with pytest.raises(diskfull.WriteError, match=r"disk full writing a checkpoint in .*checkpoints \(needs about 24 bytes"):
-        checkpoints.save(directory, tree, 64, {"frames": 1024}, keep=2)
-    assert sorted(os.listdir(directory)) == ["iter_000000032"]          # the intact one, nothing else
-    assert checkpoints.listing(directory) == [(32, first)]
-    captured = capsys.readouterr()
-    assert "Traceback" not in captured.err and "Event loop" not in captured.err
+    proc = subprocess.run([sys.executable, "-c", FAILED_SAVE, directory], capture_output=True, text=True,
+                          timeout=300, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out, err = proc.stdout, proc.stderr
+    assert "line: disk full writing a checkpoint in " in out and "(needs about 24 bytes" in out
+    assert "listing: ['iter_000000032']" in out
+    assert "another thread's output during the save" in out
+    assert "orbax" not in err and "No space left" not in err, err
+    assert "ZeroDivisionError" in err and "KeyError: 'an unrelated task'" in err and "an unrelated asyncio error" in err
 
 
 def test_what_interrupted_saves_leave_resolves_to_the_newest_whole_copy(tmp_path):
@@ -101,8 +143,9 @@ def test_too_little_room_for_the_checkpoints_is_one_line_before_anything_is_writ
     with pytest.raises(ConfigError) as err:
         runner.checkpoint_room(TINY, make_agent(TINY), env, run, schedule, used)
     line = str(err.value)
-    assert line.startswith("checkpoints: up to 27.9 MB each (full replay buffers), keeping 2; 5.0 MB free under")
-    assert "may need 83.6 MB more" in line and "--ignore-disk-space" in line and "\n" not in line
+    assert line.startswith("checkpoints: about 13.7 MB each (compressed; the replay buffers as full as the run leaves "
+                           "them), keeping 2; 5.0 MB free under")
+    assert "may need 41.2 MB more" in line and "--ignore-disk-space" in line and "\n" not in line
     assert runner.checkpoint_room(TINY, make_agent(TINY), env, run, schedule, used, ignore_disk_space=True) == \
         line.split(": the checkpoints")[0]
     assert not os.path.exists(run.path)
@@ -149,8 +192,13 @@ def test_rows_and_tensorboard_events_on_a_full_disk_are_write_errors(monkeypatch
     with pytest.raises(diskfull.WriteError, match=r"disk full writing the metric rows \(metrics.jsonl\) in "):
         run.append_rows([{"kind": "train", "frames": 1}])
     # tensorboardX writes from its own thread: the failure there comes back in ours, as one error.
+    import threading
+
     from tensorboardX import record_writer
+    hook = threading.excepthook
     events = tb.EventWriter(run.path, seeds=1)
+    assert not os.path.exists(os.path.join(run.path, "tb"))    # no event file before the first event
+    events.rows([{"kind": "train", "frames": 512, "critic_loss": [2.0]}])
     monkeypatch.setattr(record_writer.RecordWriter, "write", no_room)
     row = {"kind": "train", "frames": 1024, "critic_loss": [1.0]}
     events.rows([row])
@@ -163,3 +211,24 @@ def test_rows_and_tensorboard_events_on_a_full_disk_are_write_errors(monkeypatch
             events.rows([row])
     events.close()
     assert "Traceback" not in capsys.readouterr().err
+    assert threading.excepthook is hook          # nothing process-wide changed
+
+
+def test_a_refused_overwrite_leaves_the_old_run_byte_identical(monkeypatch, tmp_path):
+    """--overwrite removes the old run only once every check has passed: a run refused for want of
+    space leaves every file of the run it was to replace as it was."""
+    import hashlib
+    out = tmp_path / "run"
+    (out / rd.CHECKPOINTS / "iter_000000032").mkdir(parents=True)
+    (out / rd.CHECKPOINTS / "iter_000000032" / "d").write_bytes(os.urandom(4096))
+    (out / rd.CONFIG).write_text(json.dumps(TINY.to_dict()))
+    (out / rd.METRICS).write_text('{"kind": "eval", "frames": 1024}\n')
+
+    def snapshot():
+        return {os.path.relpath(os.path.join(here, f), out): hashlib.sha256(open(os.path.join(here, f), "rb").read())
+                .hexdigest() for here, _, files in os.walk(out) for f in files}
+    before = snapshot()
+    monkeypatch.setattr(diskfull, "free_bytes", lambda path: 5_000_000)
+    with pytest.raises(ConfigError, match="may need"):
+        runner.train(TINY, str(out), overwrite=True, progress=False, say=lambda m: None)
+    assert snapshot() == before

@@ -32,11 +32,14 @@ FAKE_TRAIN = textwrap.dedent("""
 """)
 
 
-def _record(root, rel, frames, last_eval):
+def _record(root, rel, frames, last_eval, config=None, commit="e843662"):
     path = os.path.join(root, rel)
     os.makedirs(path, exist_ok=True)
     with open(os.path.join(path, "config.json"), "w") as f:
-        json.dump({"task": "walker_walk", "frames": frames, "seeds": 1, "num_envs": 1}, f)
+        json.dump(config or {"task": "walker_walk", "frames": frames, "seeds": 1, "num_envs": 1}, f)
+    if commit is not None:
+        with open(os.path.join(path, "source.json"), "w") as f:
+            json.dump({"commit": commit, "card": "NVIDIA H200"}, f)
     with open(os.path.join(path, "metrics.jsonl"), "w") as f:
         f.write(json.dumps({"kind": "eval", "eval": 0, "frames": last_eval, "eval_return": [1.0]}) + "\n")
         f.write('{"kind": "eval", "frames": 99')   # a line cut by the end of a slot is ignored
@@ -82,6 +85,51 @@ def test_plan_skips_done_entries_and_those_that_do_not_fit(repo):
     fates = {e.name: fate for e, fate in owed.plan(o, 1.0, [str(repo)])}
     assert [n for n, f in fates.items() if f == "run"] == ["partial_run"]
     assert owed.load(owed.DEFAULT_OWED).entries, "the project's own owed list parses"
+
+
+def _train_entry(tmp_path, flags):
+    (tmp_path / "owed.toml").write_text(
+        f'[[entry]]\nname = "real"\ncommand = "python3 -m cibc_jax.train {flags}"\nminutes = 1\nrecord = "results/w/real"\n')
+    return owed.load(str(tmp_path / "owed.toml"))
+
+
+def test_a_record_is_done_only_with_the_commands_config_and_a_commit(tmp_path):
+    """task, agent, CIBC branches, seeds, frames and --eval-colors must be the command's; a record of
+    another config, or without a commit, is listed as such and stays owed."""
+    from cibc_jax.config import TrainConfig
+    from cibc_jax.defaults import defaults_for
+    import dataclasses
+    o = _train_entry(tmp_path, "--task walker_walk --no-cibc --frames 100 --seeds 3 --eval-every 100 --eval-colors hard")
+    (entry,) = o.entries
+    ours = dataclasses.replace(defaults_for("sac", "walker_walk", cibc=False), frames=100, seeds=3, eval_every=100,
+                               eval_colors=("hard",))
+    _record(tmp_path, "results/w/real", 100, 100, config=ours.to_dict())
+    assert owed.state(entry, [str(tmp_path)]) == "done"
+    for other in (dataclasses.replace(ours, seeds=2), dataclasses.replace(ours, eval_colors=()),
+                  dataclasses.replace(ours, cibc=defaults_for("sac", "walker_walk").cibc),
+                  dataclasses.replace(ours, task="walker_run"), defaults_for("drqv2", "walker_walk", cibc=False)):
+        _record(tmp_path, "results/w/real", other.frames, other.frames, config=other.to_dict())
+        assert owed.state(entry, [str(tmp_path)]) == "other code/config", other
+        (fate,) = [f for _, f in owed.plan(o, 600, [str(tmp_path)])]
+        assert fate == "run (record: other code/config)"
+    _record(tmp_path, "results/w/real", 100, 100, config=ours.to_dict(), commit="")
+    assert owed.state(entry, [str(tmp_path)]) == "other code/config"
+    os.remove(tmp_path / "results" / "w" / "real" / "source.json")
+    assert owed.state(entry, [str(tmp_path)]) == "other code/config"
+    assert TrainConfig.from_dict(ours.to_dict()) == ours
+
+
+def test_malformed_rows_are_not_done_and_never_a_crash(tmp_path):
+    o = _train_entry(tmp_path, "--task walker_walk --no-cibc --frames 100")
+    path = tmp_path / "results" / "w" / "real"
+    path.mkdir(parents=True)
+    (path / "config.json").write_text('{"frames": 100}')
+    (path / "metrics.jsonl").write_text('{"kind": "eval"}\n[1, 2]\n{"kind": "eval", "frames": "x"}\n"text"\n')
+    assert owed.last_eval_frames(str(path)) == (100, None)
+    assert owed.state(o.entries[0], [str(tmp_path)]) == "owed"
+    r = subprocess.run([sys.executable, os.path.join(EXPERIMENTS, "owed.py"), "next", "600", "--owed",
+                        str(tmp_path / "owed.toml"), "--root", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.startswith("real\t"), r.stderr
 
 
 def test_bad_owed_file_is_one_error_line(tmp_path):

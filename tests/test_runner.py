@@ -76,6 +76,18 @@ def test_default_agent_metrics_are_pinned(full_run):
             assert row[name] == value, name
 
 
+def test_the_checkpoint_estimate_is_within_20_percent_of_the_disk(full_run):
+    """The line a run says before it writes anything estimates each checkpoint within 20% of what the
+    run's last checkpoint (its fullest replay buffers) takes on disk."""
+    out, result = full_run
+    (line,) = [m for m in SAID if m.startswith("checkpoints: about ")]
+    number, unit = line[len("checkpoints: about "):].split()[:2]
+    estimate = float(number) * {"GB": 1e9, "MB": 1e6, "kB": 1e3}[unit]
+    last = rd.RunDir(out).checkpoints()[-1][1]
+    on_disk = sum(os.path.getsize(os.path.join(here, f)) for here, _, files in os.walk(last) for f in files)
+    assert abs(estimate - on_disk) <= 0.2 * on_disk, (line, on_disk)
+
+
 def test_tiny_run_writes_every_artefact(full_run):
     out, result = full_run
     assert result.complete and result.stopped is None and result.frames == 2048
@@ -256,8 +268,16 @@ def test_nan_stops_training_naming_where():
     nan = _stats(metric_sums={"critic_loss": np.array([1.0, np.nan]), "style_infonce": np.zeros(2)})
     with pytest.raises(runner.TrainingError, match=r"NaN in critic_loss \(seeds \[1\]\)"):
         runner.check_finite(nan, None)
-    with pytest.raises(runner.TrainingError, match=r"physics state of seed\(s\) \[0\]; the newest checkpoint is c"):
-        runner.check_finite(_stats(physics_finite=np.array([False, True])), "c")
+    rows = [{"kind": "train", "frames": 512, "critic_loss": [0.5, 0.7], "actor_loss": [-2.0, -3.0]},
+            {"kind": "eval", "frames": 512, "eval_return": [1.0, 2.0]},
+            {"kind": "train", "frames": 1024, "critic_loss": [1e9, None], "actor_loss": [None, -3.0]}]
+    with pytest.raises(runner.TrainingError) as err:
+        runner.check_finite(_stats(physics_finite=np.array([False, True])), "c", rows)
+    line = str(err.value)
+    assert line.startswith("NaN in the physics state of seed(s) [0] (the agent's actions were NaN: it diverged); "
+                           "likely causes, in order: a learning rate too high (the --*-lr flags), then bfloat16")
+    assert line.endswith("; the last finite train row (frames 512): critic_loss 0.6, actor_loss -2.5; "
+                         "the newest checkpoint is c") and "\n" not in line
 
 
 def test_evaluate_from_a_checkpoint_reads_the_agents_and_writes_returns_and_a_video(full_run, capsys):
@@ -433,23 +453,43 @@ def _cli(*args):
                           timeout=900)
 
 
+def _cli_filling_the_disk(disk: str, leave: int, *args):
+    """The CLI, with the disk filled (a file) right after the run's checkpoint estimate passed, so that
+    `leave` bytes are left: (return code, stderr)."""
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "cibc_jax.train", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if line.startswith("checkpoints: about"):
+            with open(os.path.join(disk, "filler"), "wb") as f:
+                f.write(b"\0" * max(0, shutil.disk_usage(disk).free - leave))
+            break
+    lines.append(proc.stderr.read())
+    return proc.wait(timeout=900), "".join(lines)
+
+
 def test_a_full_disk_stops_in_one_line_and_a_resume_after_freeing_space_continues_bit_for_bit(full_run, tmp_path):
-    """The tiny run on a 20 MB disk: its third checkpoint does not fit. One `error:` line (what, where,
-    the room left, the checkpoint to resume from and the command), exit 2, no traceback and no
-    asyncio noise; the intact checkpoints stay and no partial folder does. With more room (and a
-    leftover of a killed save planted), the resume says it removed the leftover in one line and
+    """The tiny run on a 60 MB disk, which its checkpoints' estimate fits (no --ignore-disk-space);
+    then the disk fills (another writer) so that its second checkpoint does not fit. One `error:`
+    line (what, where, the room left, the checkpoint to resume from and the command), exit 2, no
+    traceback and no asyncio noise; the intact checkpoint stays and no partial folder does. With more
+    room (and a leftover of a killed save planted), the resume says what it removed in one line and
     logs exactly the uninterrupted run's rows."""
     _, full = full_run
-    with _tmpfs(tmp_path / "disk", "20m") as disk:
+    with _tmpfs(tmp_path / "disk", "60m") as disk:
         out = os.path.join(disk, "run")
-        first = _cli(*TINY_FLAGS, "--out", out, "--no-progress", "--ignore-disk-space")
+        code, stderr = _cli_filling_the_disk(disk, 18_000_000, *TINY_FLAGS, "--out", out, "--no-progress")
+        first = subprocess.CompletedProcess([], code, "", stderr)
         errors = [line for line in first.stderr.splitlines() if line.startswith("error:")]
         assert first.returncode == 2 and len(errors) == 1, first.stderr[-3000:]
         assert errors[0].startswith(f"error: disk full writing a checkpoint in {out}/checkpoints (needs about ")
         assert f"free); the newest intact checkpoint is {out}/checkpoints/iter_" in errors[0]
         assert errors[0].endswith(f"-m cibc_jax.train --resume {out}")
         assert "Traceback" not in first.stderr and "Exception ignored" not in first.stderr
-        assert first.stderr.splitlines()[0].startswith("checkpoints: up to 27.9 MB each")
+        assert [line for line in first.stderr.splitlines() if line.startswith("checkpoints:")][0].startswith(
+            "checkpoints: about 13.7 MB each")
         kept = rd.RunDir(out).checkpoints()
         assert kept and sorted(os.listdir(os.path.join(out, rd.CHECKPOINTS))) == [os.path.basename(p) for _, p in kept]
         os.makedirs(os.path.join(out, rd.CHECKPOINTS, "iter_000000096.tmp.orbax-checkpoint-tmp-1"))   # a killed save

@@ -66,3 +66,13 @@ def test_a_longer_run_extends_one_on_its_grid_and_says_why_not_otherwise():
     problem = off_grid.extension_problem(make_schedule(dataclasses.replace(TINY, frames=4096, eval_every=1024)))
     assert "2000 frames" in problem and "not on the evaluation grid" in problem and "\n" not in problem
     assert longer.extension_problem(short) is not None  # shorter is no extension
+
+
+def test_a_run_no_longer_than_its_warm_up_is_warned_of_in_one_line():
+    assert make_schedule(TINY).warnings == ()
+    # The README's CPU cartpole line cut to 4000 frames: 500 agent steps at action repeat 8, warm-up 1000.
+    s = make_schedule(dataclasses.replace(TINY, frames=4000, num_envs=1, init_steps=1000))
+    (line,) = s.warnings
+    assert line == ("this run trains nothing: its 500 agent steps per seed (--frames 4000 / action repeat 8) do not "
+                    "exceed the 1000 of random warm-up; lower --init-steps or raise --frames")
+    assert make_schedule(dataclasses.replace(TINY, frames=8016, num_envs=1, init_steps=1000)).warnings == ()

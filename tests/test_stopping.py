@@ -1,4 +1,6 @@
 """stopping.wait's poll hook, the note the first slow iteration of updates says through it, the bar's clock."""
+import pytest
+
 from cibc_jax import stopping, timeleft
 
 
@@ -36,3 +38,50 @@ def test_the_time_left_counts_days_instead_of_wrapping_at_24_hours():
     assert timeleft.clock(59.6) == "00:01:00" and timeleft.clock(3 * 3600 + 62) == "03:01:02"
     assert timeleft.clock(348 * 3600 + 125) == "14d 12:02:05"  # (a plain H:M:S clock said 12:02:05)
     assert timeleft.clock(86400) == "1d 00:00:00"
+
+
+def test_the_bar_shows_the_last_evaluation_with_its_frame():
+    assert timeleft.eval_label(489.4, 20_000) == "489 @ 20k"
+    assert timeleft.eval_label(227.0, 1_500_000) == "227 @ 1.5M" and timeleft.eval_label(3.0, 512) == "3 @ 512"
+
+    class Bar:
+        def set_postfix(self, post):
+            self.post = post
+
+        def update(self, n):
+            pass
+    bar = timeleft.Bar.__new__(timeleft.Bar)
+    bar.bar = Bar()
+    bar.update(16, 50.0, (489.4, 20_000), "train", 60.0)
+    assert bar.bar.post["eval"] == "489 @ 20k"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_during_the_compile_stops_within_5_seconds_in_one_line(sig, tmp_path):
+    """The compile is left to its thread: the run stops at once, says one stop line, exit 128 + N."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tiny import TINY_FLAGS
+    out = str(tmp_path / "run")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"))  # no cache hit
+    proc = subprocess.Popen([sys.executable, "-m", "cibc_jax.train", *TINY_FLAGS, "--out", out, "--no-progress",
+                             "--no-tensorboard", "--ignore-disk-space"], stderr=subprocess.PIPE, text=True, env=env)
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if line.startswith("compiling the training program"):
+            break
+    time.sleep(1.0)   # well inside the compile (tens of seconds on a CPU)
+    sent = time.perf_counter()
+    proc.send_signal(getattr(signal, sig))
+    rest = proc.stderr.read()
+    code = proc.wait(timeout=60)
+    assert time.perf_counter() - sent < 5.0
+    assert code == 128 + getattr(signal, sig), rest
+    stops = [line for line in rest.splitlines() if line.strip()]
+    assert len(stops) == 1 and stops[0].startswith(f"stopped by {sig} before the first chunk"), rest
