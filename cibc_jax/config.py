@@ -249,7 +249,7 @@ class TrainConfig:
     num_envs: int = _f(1, "envs per seed")
     init_steps: int = _f(1000, "agent steps of uniform random actions (CURL)")
     batch_size: int = _f(512, "replay batch per update (CURL's final runs)")
-    replay_capacity: int = _f(100_000, "transitions per seed (CURL)")
+    replay_capacity: int = _f(100_000, "transitions per seed (CURL); a run that stores fewer (frames / action repeat) holds only those")
     updates_per_step: float = _f(1.0, "updates per agent step (CURL: 1)")
     eval_every: int = _f(10_000, "frames between evaluations")
     eval_episodes: int = _f(10, "deterministic episodes per evaluation and seed")
@@ -321,6 +321,18 @@ class TrainConfig:
         if self.eval_colors and training:
             kwargs["colors"] = ("default", *self.eval_colors)
         return kwargs
+
+    @property
+    def agent_steps(self) -> int:
+        """Agent steps (transitions) per seed the run takes: whole iterations of `num_envs` envs."""
+        per_iteration = self.num_envs * self.resolved_action_repeat
+        return math.ceil(self.frames / per_iteration) * self.num_envs
+
+    @property
+    def replay_size(self) -> int:
+        """Transitions per seed the replay buffer holds: `replay_capacity`, or the run's own agent
+        steps where those are fewer (a buffer larger than the run can fill is memory for nothing)."""
+        return min(self.replay_capacity, self.agent_steps)
 
     @property
     def agent_name(self) -> str:

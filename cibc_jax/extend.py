@@ -8,6 +8,11 @@ evaluation in flight moves, with its frozen policy, its envs and its returns so 
 index % K_old to slot index % K_new (the slot the longer run's schedule gives it), and the other
 slots start free with freshly reset envs (each evaluation restarts its envs from keys fixed by
 its index, so those states never reach a result).
+
+A shorter run's replay buffers hold only its own transitions (`TrainConfig.replay_size`); the
+longer run's may hold more, and then grow (`grown_buffers`): the transitions keep their slots (a
+buffer that small never wrapped), the new slots are empty, and each episode's start frame moves
+to the slot its episode number gives in the larger table of starts.
 """
 from __future__ import annotations
 
@@ -38,8 +43,35 @@ def carry_shapes(agent, env, layout: loop.Layout, replay_capacity: int, seed: in
     return jax.eval_shape(lambda: loop.init_carry(agent, env, layout, replay_capacity, seed))
 
 
+def grown_buffers(old, fresh):
+    """The replay buffers `old` (batched over seeds) in the shape of `fresh`'s, which hold at least as
+    many transitions per env; `old` itself where the shapes agree."""
+    cap_old, cap_new = old.frames.shape[2], fresh.frames.shape[2]
+    if cap_old == cap_new:
+        return old
+    if cap_old > cap_new or int(np.max(np.asarray(old.inserted))) > cap_old:
+        raise ConfigError(f"cannot grow a replay buffer of {cap_old} transitions per env that has wrapped "
+                          f"into one of {cap_new}")
+
+    def slots(new_leaf, old_leaf):   # (S, N, C, ...): the old slots first, the rest as a fresh buffer's
+        new = np.array(new_leaf)
+        new[:, :, :cap_old] = np.asarray(old_leaf)
+        return new
+    grown = {name: slots(getattr(fresh, name), getattr(old, name))
+             for name in ("frames", "action", "reward", "terminal", "episode_time", "episode")}
+    starts_old, starts = np.asarray(old.starts), np.array(fresh.starts)
+    e_old, e_new = starts_old.shape[2], starts.shape[2]
+    current = np.asarray(old.current_episode)
+    for s, n in np.ndindex(current.shape):   # the episodes whose start frames the old table still holds
+        for episode in range(max(0, int(current[s, n]) - e_old + 1), int(current[s, n]) + 1):
+            starts[s, n, episode % e_new] = starts_old[s, n, episode % e_old]
+    return old.replace(**grown, starts=starts)
+
+
 def extended_carry(old: loop.Carry, old_layout: loop.Layout, new_layout: loop.Layout, fresh: loop.Carry) -> loop.Carry:
     """`old` (a checkpoint of the shorter run) as a carry of the longer run, whose fresh carry is `fresh`."""
+    if old.buffers is not None and fresh.buffers is not None:
+        old = old.replace(buffers=grown_buffers(old.buffers, fresh.buffers))
     n_evals = len(new_layout.eval_iterations)
     pad = n_evals - np.shape(old.evals.results)[1]
     results = np.pad(np.asarray(old.evals.results), ((0, 0), (0, pad)), constant_values=np.nan)

@@ -42,7 +42,7 @@ class TrainResult:
 
 def check_replay_fits(cfg: TrainConfig, env: envs.Env, devices: list) -> None:
     """Each device holds the buffers of its own seeds; refuse a run whose buffers cannot fit."""
-    per_seed = replay.nbytes(cfg.replay_capacity, cfg.num_envs, (cfg.height, cfg.width, 3), env.action_size,
+    per_seed = replay.nbytes(cfg.replay_size, cfg.num_envs, (cfg.height, cfg.width, 3), env.action_size,
                              cfg.frame_stack, env.max_agent_steps)
     device = devices[0]
     limit = None
@@ -58,7 +58,7 @@ def check_replay_fits(cfg: TrainConfig, env: envs.Env, devices: list) -> None:
     need = seeds_here * per_seed
     if need > 0.8 * limit:
         raise ConfigError(f"the replay buffers need {need / 2**30:.1f} GiB ({seeds_here} seed(s) x "
-                          f"{cfg.replay_capacity} transitions of {cfg.height}x{cfg.width}x3 bytes) but the "
+                          f"{cfg.replay_size} transitions of {cfg.height}x{cfg.width}x3 bytes) but the "
                           f"{where} is {limit / 2**30:.1f} GiB; lower --replay-capacity or --seeds")
 
 
@@ -212,6 +212,9 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     used, run, schedule, env = prepare(cfg, out, agent, resume, devices, overwrite)
     if used[0].platform == "cpu":
         say("note: no accelerator found, running on CPU; this is slow (shorten the run with --frames)")
+    if cfg.replay_size < cfg.replay_capacity:
+        say(f"note: the replay buffers hold {cfg.replay_size} transitions per seed, all this run stores "
+            f"(--replay-capacity {cfg.replay_capacity} would be memory for nothing)")
     say("building the agents, replay buffers and envs...")
     # The fresh carry: the room check's sample and the run's start (or a restore's template). Nothing is written.
     fresh = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, _layout(cfg, schedule, env), used))
@@ -274,8 +277,8 @@ def _program_key(cfg: TrainConfig, agent, layout: loop.Layout, used) -> tuple:
 def init_program(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, used):
     """The jitted fresh-carry program kept for this run (programs.py); its trace is shared by
     `checkpoint_room`'s shapes and `fresh_carry`'s build (one trace, not two)."""
-    return programs.cached("init_carry", _program_key(cfg, agent, layout, used) + (cfg.replay_capacity, cfg.seed),
-                           lambda: loop.init_carry_program(agent, env, layout, cfg.replay_capacity, cfg.seed))
+    return programs.cached("init_carry", _program_key(cfg, agent, layout, used) + (cfg.replay_size, cfg.seed),
+                           lambda: loop.init_carry_program(agent, env, layout, cfg.replay_size, cfg.seed))
 
 
 def fresh_carry(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, used) -> loop.Carry:
@@ -350,7 +353,7 @@ def _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, sa
         if not extend.extends(was, cfg) or make_schedule(was).extension_problem(schedule):
             return None
         shorter["layout"] = _layout(was, make_schedule(was), env)
-        return extend.carry_shapes(agent, env, shorter["layout"], cfg.replay_capacity, cfg.seed), was
+        return extend.carry_shapes(agent, env, shorter["layout"], was.replay_size, cfg.seed), was
 
     restored, iteration, read_with = run.restore_extending(carry, cfg, older, warn=say)
     checkpoint = run.checkpoints()[-1][1]

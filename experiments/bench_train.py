@@ -129,7 +129,7 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
     print(f"[{name}] {seeds} seed(s) x {num_envs} envs, {layout.cohorts} eval cohort(s) x {cfg.eval_episodes} envs; "
           f"{float(schedule.updates_per_iteration):g} updates/iteration", flush=True)
     t0 = time.perf_counter()
-    carry = jax.block_until_ready(loop.init_carry(agent, env, layout, cfg.replay_capacity, cfg.seed))
+    carry = jax.block_until_ready(loop.init_carry(agent, env, layout, cfg.replay_size, cfg.seed))
     init_s = time.perf_counter() - t0
     chunk = jax.jit(loop.make_chunk(agent, env, layout), donate_argnums=0)
     t0 = time.perf_counter()

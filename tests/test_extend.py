@@ -50,3 +50,33 @@ def test_more_cohorts_move_each_running_evaluation_to_its_slot_in_the_longer_run
     assert q.tolist() == [[100, 101, 103, 102, 4], [104, 105, 107, 106, 9]]
     assert new.evals.results.shape == (2, 7) and new.agents is old.agents and int(new.iteration) == 9
     assert new.evals.video_index.tolist() == [2, 2]
+
+
+def test_a_buffer_sized_to_the_shorter_run_grows_keeping_every_transition():
+    """A run's buffers hold only its own transitions (TrainConfig.replay_size); extended, they grow:
+    the same transitions sample to the same batches, the new slots are empty."""
+    import jax
+    import jax.numpy as jnp
+
+    from cibc_jax import replay
+    from cibc_jax.extend import grown_buffers
+
+    def filled(capacity, steps):
+        buf = replay.init(capacity, 2, (4, 4, 3), 1, 3, episode_steps=2)
+        buf = replay.start_episodes(buf, jnp.full((2, 4, 4, 3), 9, jnp.uint8))
+        for t in range(steps):
+            frame = jnp.full((2, 4, 4, 3), t + 1, jnp.uint8)
+            last = jnp.full((2,), t % 2 == 1)
+            buf = replay.insert(buf, jnp.full((2, 1), float(t)), jnp.full((2,), float(t)), frame, last & False, last,
+                                jnp.full((2, 4, 4, 3), 50 + t, jnp.uint8))
+        return jax.tree.map(lambda x: x[None], buf)     # one seed
+    small, large = filled(2 * 5, 5), filled(2 * 12, 0)   # 5 per env, full; room for 12 per env
+    grown = jax.tree.map(jnp.asarray, grown_buffers(small, large))
+    assert grown.frames.shape == large.frames.shape and grown.starts.shape == large.starts.shape
+    one = lambda b: jax.tree.map(lambda x: x[0], b)  # noqa: E731
+    same = filled(2 * 12, 5)                           # the same 5 steps into the larger buffer
+    for key in jax.random.split(jax.random.PRNGKey(0), 3):
+        np.testing.assert_array_equal(replay.valid_mask(one(grown)), replay.valid_mask(one(same)))
+        got, want = replay.sample(one(grown), key, 8), replay.sample(one(same), key, 8)
+        jax.tree.map(np.testing.assert_array_equal, got, want)
+    assert grown_buffers(small, small) is small

@@ -6,6 +6,7 @@ or its compiled program (the persistent compilation cache makes the later compil
 """
 import contextlib
 import dataclasses
+import glob
 import json
 import os
 import shutil
@@ -76,6 +77,18 @@ def test_default_agent_metrics_are_pinned(full_run):
             assert row[name] == value, name
 
 
+def test_a_buffer_capped_at_what_the_run_stores_learns_exactly_as_the_full_one(full_run, tmp_path, monkeypatch):
+    """TINY stores 256 transitions per seed of its --replay-capacity 2000: its buffers hold 256 (one note
+    line says so), and its first train row is exactly that of the run with the full 2000."""
+    assert TINY.replay_size == 256 and TINY.replay_capacity == 2000
+    assert any(m.startswith("note: the replay buffers hold 256 transitions per seed") for m in SAID)
+    monkeypatch.setattr(type(TINY), "replay_size", property(lambda cfg: cfg.replay_capacity))
+    uncapped = runner.train(TINY, str(tmp_path / "full"), progress=False, stop_after_iterations=64,
+                            say=lambda _: None, tensorboard=False)
+    first = lambda rows: [r for r in without_timings(rows) if r["kind"] == "train"][0]  # noqa: E731
+    assert first(uncapped.rows) == first(full_run[1].rows)
+
+
 def test_the_checkpoint_estimate_is_within_20_percent_of_the_disk(full_run):
     """The line a run says before it writes anything estimates each checkpoint within 20% of what the
     run's last checkpoint (its fullest replay buffers) takes on disk."""
@@ -125,6 +138,11 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
     second = runner.train(TINY, out, resume=True, progress=False, say=lambda _: None)
     assert second.complete
     assert as_logged(first.rows + second.rows) == as_logged(full.rows)
+    # A resume that logs nothing more (the run is complete) writes no event file, empty or not.
+    events = lambda: sorted(glob.glob(os.path.join(out, "tb", "*", "events.out.tfevents.*")))  # noqa: E731
+    before = events()
+    third = runner.train(TINY, out, resume=True, progress=False, say=lambda _: None)
+    assert third.rows == [] and events() == before
     # Evaluation 1 ran the agent exactly as it was after iteration 64 (in cohort slot 1 % 2).
     final, _ = rd.RunDir(out).restore(template, TINY)
     frozen = jax.tree.map(lambda x: x[:, 1], final.evals.policy)

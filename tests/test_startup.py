@@ -21,3 +21,12 @@ def test_importing_the_package_prints_nothing():
                           capture_output=True, text=True, env=env, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout == "" and proc.stderr == "", (proc.stdout, proc.stderr)
+
+
+def test_make_setup_keeps_setuptools_editable_install_warning_off_the_terminal():
+    """setuptools prints a block for every editable install (a BuildBackendWarning, a UserWarning);
+    `make setup` installs with that warning ignored (checked by hand: no block is printed)."""
+    root = os.path.join(os.path.dirname(__file__), "..")
+    proc = subprocess.run(["make", "-n", "setup", "VENV=/nonexistent/venv"], cwd=root, capture_output=True, text=True)
+    (install,) = [line for line in proc.stdout.splitlines() if "pip install" in line and "-e" in line]
+    assert install.startswith("PYTHONWARNINGS=ignore::UserWarning ")
