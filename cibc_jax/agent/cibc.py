@@ -130,6 +130,10 @@ class CIBC:
     def act(self, policy, obs, key, deterministic: bool = False):
         return self.base.act(policy, obs, key, deterministic)
 
+    def policy_features(self, policy, obs):
+        """The base's encoder features (the optional protocol method `policy_features`)."""
+        return self.base.policy_features(policy, obs)
+
     def update(self, state: CIBCState, batch: dict, key):
         return self.update_at(state, batch, key, None)
 

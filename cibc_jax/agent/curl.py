@@ -147,6 +147,13 @@ class CURL:
     def policy_params(self, state: CURLState) -> CURLPolicy:
         return CURLPolicy(convs=state.critic["encoder"]["convs"], actor=state.actor, action_size=state.action_size)
 
+    def policy_features(self, policy: CURLPolicy, obs) -> jax.Array:
+        """The critic's flat conv features of the centre crop of uint8 `obs` (what acting reads)."""
+        m = self.modules(policy.action_size)
+        obs = center_crop(obs, self.config.image_size)
+        return m.encoder.apply({"params": {"convs": policy.convs}}, obs,
+                               method=CURLEncoder.conv_features).astype(jnp.float32)
+
     def act(self, policy: CURLPolicy, obs, key, deterministic: bool = False):
         m = self.modules(policy.action_size)
         obs = center_crop(obs, self.config.image_size)

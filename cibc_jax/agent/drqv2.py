@@ -136,6 +136,11 @@ class DrQV2:
         return DrQV2Policy(encoder=state.encoder, actor=state.actor, agent_steps=state.agent_steps,
                            action_size=state.action_size)
 
+    def policy_features(self, policy: DrQV2Policy, obs) -> jax.Array:
+        """The encoder's flat conv features of uint8 `obs`: what the actor's and critic's trunks read."""
+        m = self.modules(policy.action_size)
+        return m.encoder.apply({"params": policy.encoder}, obs).astype(jnp.float32)
+
     def act(self, policy: DrQV2Policy, obs, key, deterministic: bool = False):
         m = self.modules(policy.action_size)
         mean = m.actor.apply({"params": policy.actor}, m.encoder.apply({"params": policy.encoder}, obs))

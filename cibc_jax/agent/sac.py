@@ -168,6 +168,12 @@ class SAC:
         return SACPolicy(encoder=conv_params(state.critic["encoder"]), actor=state.actor,
                          action_size=state.action_size)
 
+    def policy_features(self, policy: SACPolicy, obs) -> jax.Array:
+        """G_f's flat conv features of uint8 `obs` (..., H, W, C): what the critic's and the actor's
+        heads read, float32 (..., D)."""
+        m, _ = self.parts(policy.action_size)
+        return m.convs.apply({"params": policy.encoder}, obs).astype(jnp.float32)
+
     def act(self, policy: SACPolicy, obs, key, deterministic: bool = False):
         m, _ = self.parts(policy.action_size)
         conv_features = m.convs.apply({"params": policy.encoder}, obs)

@@ -1,0 +1,298 @@
+"""`python -m cibc_jax.probe RUN_DIR`: how much an encoder's features follow style, and how much content.
+
+CIBC's thesis is that pixel encoders in RL lean on style (texture, colour) rather than content (the
+agent's shape and pose), and that CIBC lowers the lean. This probe measures it on the features the
+agent's heads read (`policy_features`), from a checkpoint of any agent, on a CPU or a GPU:
+
+- states: `--states` physics states (default 512) along the run's own deterministic policy in
+  default colours, over `--episodes` episodes per seed (the run's task and image settings);
+- style changes: the states of a quarter of the episodes rendered again, from the same physics,
+  under `--settings` DMC-GB settings of `--colors` (hard or easy): only the pixels change;
+- content changes: pairs of different states in default colours.
+
+Figures, per seed and as mean ± 95% interval over seeds (Student t), for the trained encoder and a
+freshly initialised one of the same agent on the same states (the untrained baseline):
+
+- style sensitivity: the mean squared feature distance between a state and itself in another
+  setting over that between two different states (0: the features ignore style; 1: a colour change
+  moves them as far as a new state does);
+- content R² (default / shifted): ridge regression from features to the standardised physics state
+  (qpos, qvel), fitted on the states of some episodes in default colours, R² on the other episodes'
+  states in default colours and in the shifted settings;
+- style R²: ridge regression from features to the setting's colours (floor, body, sky RGB),
+  fitted on some settings' renders, R² on held-out settings (4 folds over the settings).
+
+A linear probe sees only what is linearly decodable; the R² figures are out of sample, against the
+training targets' mean (a model no better than that mean scores 0 or below). Writes
+`RUN_DIR/probe_<frames>.json` (or under `--out DIR`) and prints one short table.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from cibc_jax import _startup  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
+
+from cibc_jax.probe_stats import METRICS, STYLE_FOLDS, figures, summary
+
+LABELS = {"style_sensitivity": "style sensitivity", "content_r2_default": "content R² (default colours)",
+          "content_r2_shifted": "content R² (shifted colours)", "style_r2": "style R² (held-out settings)"}
+
+
+@dataclasses.dataclass(frozen=True)
+class ProbeSettings:
+    states: int = 512
+    episodes: int = 8
+    settings: int = 16
+    colors: str = "hard"
+    seed: int = 0
+
+    def __post_init__(self):
+        from cibc_jax.config import ConfigError
+        from cibc_jax.envs.colors import NAMES
+        if self.colors not in NAMES:
+            raise ConfigError(f"probe colors must be one of {', '.join(NAMES)}, got {self.colors!r}")
+        if self.episodes < 2:
+            raise ConfigError(f"the probe needs at least 2 episodes (some fit, some test), got {self.episodes}")
+        if self.states < 2 * self.episodes:
+            raise ConfigError(f"the probe needs at least 2 states per episode: --states >= {2 * self.episodes}")
+        if self.settings < STYLE_FOLDS:
+            raise ConfigError(f"the probe needs at least {STYLE_FOLDS} colour settings, got {self.settings}")
+
+
+# ------------------------------------------------------------------------------------ the programs
+
+class Prober:
+    """A run's probe, its programs built once (`measure` may be called at every evaluation): roll
+    out the policies in default colours, render chosen states again in each setting, read features."""
+
+    def __init__(self, cfg, agent, settings: ProbeSettings = ProbeSettings()):
+        import jax
+        import jax.numpy as jnp
+
+        from cibc_jax import envs, seeds
+
+        self.cfg, self.agent, self.settings = cfg, agent, settings
+        env = envs.make(cfg.task, **{**cfg.env_kwargs(training=False), "colors": ("default", settings.colors)})
+        start, count = env.color_ranges[settings.colors]
+        rng = np.random.default_rng(settings.seed)
+        self.rows = [int(env.color_ranges["default"][0])] + sorted(
+            int(start + r) for r in rng.choice(count, settings.settings, replace=False))
+        self.colours = np.asarray(env.palette)[self.rows[1:]].reshape(settings.settings, -1)
+        self.env, self.per_episode = env, settings.states // settings.episodes
+        greedy = seeds.act_seeds(cfg.seed_loop, agent, deterministic=True)
+        default_set = jnp.asarray(env.color_ranges["default"], jnp.int32)
+
+        def physics(state):
+            return state.data.qpos, state.data.qvel, state.info["task"]
+
+        @jax.jit
+        def rollout(policies, keys):   # keys (S, E) -> qpos (S, E, T + 1, nq), qvel, task state
+            start_state = jax.vmap(jax.vmap(lambda k: env.reset(k, default_set)))(keys)
+            unused = jax.random.split(jax.random.PRNGKey(0), keys.shape[0])
+
+            def body(state, _):
+                state = jax.vmap(jax.vmap(env.step))(state, greedy(policies, state.obs, unused))
+                return state, physics(state)
+            _, steps = jax.lax.scan(body, start_state, None, length=env.max_agent_steps)
+            return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]).swapaxes(0, 1).swapaxes(1, 2),
+                                physics(start_state), steps)
+
+        @jax.jit
+        def render(qpos, qvel, task, row):   # (M, k, ...) physics of each state's stack -> uint8 (M, H, W, 3k)
+            def frame(q, v, t):
+                return env.render(env.data_from_state(q, v, **t), color=row)
+            m, k = qpos.shape[:2]
+            flat = jax.vmap(frame)(qpos.reshape((m * k,) + qpos.shape[2:]), qvel.reshape((m * k,) + qvel.shape[2:]),
+                                   jax.tree.map(lambda x: x.reshape((m * k,) + x.shape[2:]), task))
+            frames = flat.reshape((m, k) + flat.shape[1:])
+            return jnp.concatenate([frames[:, j] for j in range(k)], axis=-1)
+
+        self._rollout, self._render = rollout, render
+        self._features = jax.jit(agent.policy_features)
+
+    def _stacks(self, tree, s: int, e: np.ndarray, t: np.ndarray):
+        """Each chosen state's stack of physics (times t - k + 1 .. t, clamped at the episode's start)."""
+        k = self.cfg.frame_stack
+        times = np.maximum(t[:, None] - np.arange(k - 1, -1, -1)[None], 0)   # (N, k)
+        return {name: np.asarray(leaf)[s][e[:, None], times] for name, leaf in tree.items()}
+
+    def states(self, policies) -> list[dict]:
+        """Per seed: the chosen states' physics stacks, targets (qpos, qvel) and episodes."""
+        import jax
+
+        st = self.settings
+        seeds_count = jax.tree.leaves(policies)[0].shape[0]
+        keys = jax.vmap(lambda s: jax.random.split(jax.random.fold_in(jax.random.PRNGKey(st.seed + 7919), s),
+                                                   st.episodes))(np.arange(seeds_count))
+        qpos, qvel, task = jax.device_get(self._rollout(policies, keys))
+        out, steps = [], qpos.shape[2]
+        for s in range(seeds_count):
+            rng = np.random.default_rng([st.seed, s])
+            t = np.concatenate([np.sort(rng.choice(steps, self.per_episode, replace=False)) for _ in range(st.episodes)])
+            e = np.repeat(np.arange(st.episodes), self.per_episode)
+            stack = self._stacks({"qpos": qpos, "qvel": qvel, **{f"task/{n}": v for n, v in task.items()}}, s, e, t)
+            held = np.isin(e, np.arange(st.episodes)[-max(1, st.episodes // 4):])   # the last quarter's episodes
+            out.append({"stack": stack, "episode": e, "held": held,
+                        "physics": np.concatenate([stack["qpos"][:, -1], stack["qvel"][:, -1]], axis=-1)})
+        return out
+
+    def observations(self, state: dict) -> tuple[np.ndarray, np.ndarray]:
+        """uint8 (N, H, W, 3k) of every state in default colours, and (K, M, H, W, 3k) of the held-out
+        states (`state["held"]`) in each setting."""
+        stack = state["stack"]
+        task = {n[len("task/"):]: v for n, v in stack.items() if n.startswith("task/")}
+        held = {n: v[state["held"]] for n, v in stack.items()}
+        held_task = {n[len("task/"):]: v for n, v in held.items() if n.startswith("task/")}
+        default = np.asarray(self._render(stack["qpos"], stack["qvel"], task, np.int32(self.rows[0])))
+        shifted = np.stack([np.asarray(self._render(held["qpos"], held["qvel"], held_task, np.int32(row)))
+                            for row in self.rows[1:]])
+        return default, shifted
+
+    def features(self, policy, obs: np.ndarray, chunk: int = 256) -> np.ndarray:
+        """float (..., D) features of uint8 observations (..., H, W, C), in chunks."""
+        flat = obs.reshape((-1,) + obs.shape[-3:])
+        parts = [np.asarray(self._features(policy, flat[i:i + chunk])) for i in range(0, len(flat), chunk)]
+        return np.concatenate(parts).reshape(obs.shape[:-3] + (-1,)).astype(np.float64)
+
+    def measure(self, policies, untrained=None) -> dict:
+        """{"trained": [figures per seed], "untrained": [...] where `untrained` policies are given}."""
+        import jax
+
+        out = {"trained": []} if untrained is None else {"trained": [], "untrained": []}
+        for s, state in enumerate(self.states(policies)):
+            default, shifted = self.observations(state)
+            for kind, stacked in (("trained", policies), ("untrained", untrained)):
+                if stacked is None:
+                    continue
+                policy = jax.tree.map(lambda x: x[s], stacked)
+                out[kind].append(figures(self.features(policy, default), self.features(policy, shifted),
+                                         state["physics"], self.colours, state["held"],
+                                         np.random.default_rng([self.settings.seed, s, 1])))
+        return out
+
+
+def untrained_policies(cfg, agent, env, seeds_count: int):
+    """Freshly initialised policies of `agent`, one per seed (the probe's baseline)."""
+    import jax
+
+    from cibc_jax import loop, seeds
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 104729), seeds_count)
+    return loop.policies(agent, seeds.init_seeds(agent, keys, env.observation_shape, env.action_size), seeds_count)
+
+
+# ------------------------------------------------------------------------------------ the command
+
+def probe_run(run_path: str, frames: int | None = None, settings: ProbeSettings = ProbeSettings(),
+              out: str | None = None, say=print) -> dict:
+    """Probe the run's checkpoint at `frames` (default: the newest intact one) and write
+    probe_<frames>.json; returns its record."""
+    import jax
+    import jax.numpy as jnp
+
+    from cibc_jax import diskfull, envs, loop, seeds
+    from cibc_jax import run_dir as rd
+    from cibc_jax.agent import make_agent
+    from cibc_jax.schedule import make_schedule
+
+    run = rd.RunDir(run_path)
+    if not os.path.isfile(run.file(rd.CONFIG)):
+        raise rd.RunDirError(f"{run_path} has no config.json; is it a run directory?")
+    cfg = run.read_config()
+    schedule = make_schedule(cfg)
+    iteration = None
+    if frames is not None:
+        available = {schedule.frames(i): i for i, _ in run.checkpoints()}
+        if frames not in available:
+            raise rd.CheckpointError(f"no checkpoint at {frames} frames in {run.checkpoint_dir}; there are: "
+                                     + (", ".join(str(f) for f in sorted(available)) or "none"))
+        iteration = available[frames]
+    agent = make_agent(cfg)
+    if not hasattr(agent, "policy_features"):
+        raise TypeError(f"{type(agent).__name__} has no policy_features(policy, obs): nothing to probe")
+    env = envs.make(cfg.task, **cfg.env_kwargs(training=False))
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
+    template = jax.eval_shape(lambda k: seeds.init_seeds(agent, k, env.observation_shape, env.action_size), keys)
+    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template)
+    agents, iteration = run.restore(template, cfg, warn=say, part="agents", iteration=iteration, quarantine=False)
+    started = time.perf_counter()
+    prober = Prober(cfg, agent, settings)
+    per_seed = prober.measure(loop.policies(agent, jax.tree.map(jnp.asarray, agents), cfg.seeds),
+                              untrained_policies(cfg, agent, env, cfg.seeds))
+    at = int(schedule.frames(iteration))
+    record = {"run": os.path.abspath(run.path), "task": cfg.task, "agent": cfg.agent_name,
+              "cibc": None if cfg.cibc is None else {"style": cfg.cibc.style, "content": cfg.cibc.content},
+              "frames": at, "iteration": int(iteration), **dataclasses.asdict(settings),
+              "per_seed": per_seed, "summary": {k: summary(v) for k, v in per_seed.items()},
+              "seconds": time.perf_counter() - started}
+    target = out or run.path
+    with diskfull.writing("the probe's record", target):
+        os.makedirs(target, exist_ok=True)
+        path = os.path.join(target, f"probe_{at}.json")
+        with open(path, "w") as f:
+            json.dump(record, f, indent=1)
+    record["written"] = path
+    return record
+
+
+def table(record: dict) -> str:
+    """The record's summary as a few aligned lines."""
+    kinds = list(record["summary"])
+    head = (f"probe of {record['task']} ({record['agent']}{' + CIBC' if record['cibc'] else ''}) at "
+            f"{record['frames']} frames: {len(record['per_seed'][kinds[0]])} seed(s), {record['states']} states, "
+            f"{record['settings']} {record['colors']} settings; mean ± 95% CI over seeds")
+    lines = [head, f"{'':32s}" + "".join(f"{k:>20s}" for k in kinds)]
+    for name in METRICS:
+        cells = []
+        for k in kinds:
+            m = record["summary"][k][name]
+            cells.append(f"{m['mean']:8.3f} ± {m['ci95']:<8.3f}")
+        lines.append(f"{LABELS[name]:32s}" + "".join(f"{c:>20s}" for c in cells))
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cibc_jax.cli import OneLineParser
+    from cibc_jax.envs.colors import NAMES
+
+    d = ProbeSettings()
+    p = OneLineParser(prog="python -m cibc_jax.probe", description=__doc__.splitlines()[0],
+                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("run", metavar="RUN_DIR", help="a run directory (holds config.json and checkpoints/)")
+    p.add_argument("--checkpoint", type=int, default=None, metavar="FRAMES",
+                   help="probe the checkpoint taken at these frames per seed (default: the newest intact one)")
+    p.add_argument("--states", type=int, default=d.states, help="physics states per seed")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="episodes per seed the states are drawn from")
+    p.add_argument("--settings", type=int, default=d.settings, help="DMC-GB colour settings each state is rendered in")
+    p.add_argument("--colors", choices=NAMES, default=d.colors, help="the DMC-GB set the settings come from")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the episodes, the states and the settings")
+    p.add_argument("--out", default=None, metavar="DIR", help="write probe_<frames>.json here (default: the run)")
+    return p
+
+
+def main(argv=None) -> int:
+    from cibc_jax import diskfull, xla_flags
+    from cibc_jax import run_dir as rd
+    from cibc_jax.config import ConfigError
+
+    xla_flags.apply_gpu_defaults()
+    args = build_parser().parse_args(argv)
+    try:
+        settings = ProbeSettings(args.states, args.episodes, args.settings, args.colors, args.seed)
+        record = probe_run(args.run, args.checkpoint, settings, args.out, say=lambda m: print(m, file=sys.stderr))
+    except (ConfigError, rd.RunDirError, rd.CheckpointError, diskfull.WriteError, TypeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(table(record))
+    print(f"wrote {record['written']} ({record['seconds']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
