@@ -13,12 +13,13 @@ ARGS   ?=
 WORKERS ?= 2
 PYTEST  = $(PY) -m pytest -q -n $(WORKERS) --dist loadfile --no-loadscope-reorder tests
 
-.PHONY: help setup test test-fast test-sharding-py311 train evaluate bench bench-env bench-update bench-seeds bench-train clean
+.PHONY: help setup test test-fast test-sharding-py311 train evaluate probe bench bench-env bench-update bench-seeds bench-train clean
 
 help:
 	@echo "make setup              create $(VENV) and install cibc_jax[dev] (pinned by constraints.txt)"
 	@echo "make train TASK=walker_walk [ARGS='--frames 100000 --seeds 3']   train; --help lists every flag"
 	@echo "make evaluate RUN=runs/NAME [ARGS='--video']   deterministic episodes from the newest checkpoint"
+	@echo "make probe RUN=runs/NAME [ARGS='--colors easy']  the encoder's style bias from the newest checkpoint"
 	@echo "make test               the whole test suite (what CI runs; times: docs/BENCHMARKS.md, Test lanes)"
 	@echo "make test-fast          the tests under ~10 s each"
 	@echo "make test-sharding-py311  the sharding test on Python 3.11 / jax 0.10.2 (CI runs it too)"
@@ -49,6 +50,11 @@ test-sharding-py311:
 
 train: $(STAMP)
 	$(PY) -m cibc_jax.train --task $(TASK) $(ARGS)
+
+# make probe RUN=runs/walker_walk [ARGS='--checkpoint 100000 --colors easy']: the encoder's style bias
+probe: $(STAMP)
+	@test -n "$(RUN)" || { echo "error: name the run: make probe RUN=runs/NAME"; exit 2; }
+	$(PY) -m cibc_jax.probe $(RUN) $(ARGS)
 
 # make evaluate RUN=runs/walker_walk [ARGS='--episodes 10 --video --video-size 256']
 evaluate: $(STAMP)

@@ -52,8 +52,31 @@ def y_limits(low: float, high: float, span: float = MIN_Y_SPAN, bounds=RETURN_RA
     return low, high
 
 
+PROBE_LINES = {"style_sensitivity": ("style sensitivity", "-"), "content_r2_default": ("content R², default", "--"),
+               "content_r2_shifted": ("content R², shifted", ":"), "style_r2": ("style R²", "-.")}
+
+
+def probe_panel(ax, run: str) -> bool:
+    """The run's probe rows (`--probe-every`) as lines over frames, means over seeds; False if it has none."""
+    rows = sorted(rd.read_rows(run, "probe"), key=lambda r: r["frames"])
+    if not rows:
+        return False
+    frames = [r["frames"] for r in rows]
+    for name, (label, style) in PROBE_LINES.items():
+        values = [np.nanmean([np.nan if v is None else v for v in r.get(name) or [np.nan]]) for r in rows]
+        ax.plot(frames, values, linestyle=style, marker="o", markersize=3, label=label)
+    ax.axhline(0.0, color="gray", linewidth=0.6)
+    low, high = ax.get_ylim()
+    ax.set_ylim(max(low, -1.0), max(high, 1.05))   # an R² far below 0 says "not decodable": clipped at -1
+    ax.set_xlabel("env frames")
+    ax.set_ylabel("encoder probe")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), fontsize=7, frameon=False, ncol=2)
+    return True
+
+
 def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None = None, title: str = "",
-              references: dict[str, float] | None = None, bands: dict | None = None) -> list[str]:
+              references: dict[str, float] | None = None, bands: dict | None = None,
+              probe: bool = False) -> list[str]:
     """Overlay the eval curves (mean and 95% CI over seeds) of several runs (each colour shift a run
     evaluated under, `eval_return_color_<set>`, dashed in the run's colour), with dashed horizontal
     `references` (label -> return, e.g. a random policy) and grey reference `bands` (label ->
@@ -63,7 +86,11 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    with_probe = probe and len(run_dirs) == 1 and bool(rd.read_rows(run_dirs[0], "probe"))
+    if with_probe:   # a second panel below: the encoder probe's figures
+        fig, (ax, probe_ax) = plt.subplots(2, 1, figsize=(6, 7), gridspec_kw={"height_ratios": [3, 2]})
+    else:
+        fig, ax = plt.subplots(figsize=(6, 4))
     skipped, seed_counts, last = [], set(), 0
     for k, (label, (frames, mean, half)) in enumerate((bands or {}).items()):
         frames, mean, half = (np.asarray(v, float) for v in (frames, mean, half))
@@ -107,8 +134,12 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
     ax.set_title(f"{title}\n{band}" if title else band, fontsize=9)
     if ax.lines:  # below the axes, so that the curves stay visible however many there are
         entries = len(ax.get_legend_handles_labels()[1])
-        fig.set_size_inches(6, 4 + 0.17 * entries)
+        fig.set_size_inches(6, (7 if with_probe else 4) + 0.17 * entries)
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=7, frameon=False)
+    if with_probe:
+        probe_panel(probe_ax, run_dirs[0])
+        if last:
+            probe_ax.set_xlim(ax.get_xlim())
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -118,7 +149,7 @@ def plot_runs(run_dirs: Sequence[str], path: str, labels: Sequence[str] | None =
 def learning_curve(run: str) -> None:
     """RUN/curve.png from RUN's eval rows."""
     task = rd.read_config_json(run)["task"]
-    plot_runs([run], os.path.join(run, rd.CURVE), labels=[task], title=task)
+    plot_runs([run], os.path.join(run, rd.CURVE), labels=[task], title=task, probe=True)
 
 
 def video(path: str, frames: np.ndarray, frame_seconds: float) -> None:

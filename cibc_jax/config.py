@@ -264,6 +264,11 @@ class TrainConfig:
     seed_loop: Literal["map", "vmap"] = _f("map", "how one device runs its seeds: 'map' (one after another) or 'vmap'")
     eval_colors: tuple[str, ...] = _f((), "DMC-GB colour sets ('easy', 'hard') whose evaluation episodes run beside "
                                           "the default ones, in the same program")
+    probe_every: int = _f(0, "frames between style-bias probes of the encoder (cibc_jax.probe), each at an "
+                             "evaluation point: 0 for none")
+    probe_states: int = _f(512, "physics states per seed each probe measures")
+    probe_settings: int = _f(32, "DMC-GB colour settings each probe renders its states in")
+    probe_colors: Literal["easy", "hard"] = _f("hard", "the DMC-GB set the probe's settings come from")
     agent: SACConfig = dataclasses.field(default_factory=SACConfig)  # the base agent's config (any in AGENT_CONFIGS)
     cibc: CIBCConfig | None = dataclasses.field(default_factory=CIBCConfig)  # None: the base agent alone
 
@@ -274,7 +279,8 @@ class TrainConfig:
             raise ConfigError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASKS)}")
         _at_least(self, 1, "frames", "seeds", "num_envs", "batch_size", "replay_capacity", "eval_every",
                   "eval_episodes", "ckpt_every", "keep_checkpoints", "frame_stack")
-        _at_least(self, 0, "init_steps", "action_repeat", "seed")
+        _at_least(self, 0, "init_steps", "action_repeat", "seed", "probe_every")
+        _at_least(self, 4, "probe_states", "probe_settings")
         _positive(self, "updates_per_step", "chunk_seconds")
         agent_name(self.agent)
         smallest = self.agent.min_image_size()

@@ -5,7 +5,9 @@ A failed checkpoint write or read is said in one line by its caller (`diskfull`,
 orbax and TensorStore also report it themselves, at length and sometimes later: absl log lines,
 tracebacks of their worker threads, asyncio's "Task exception was never retrieved" of their
 background writes, and "Exception ignored in <coroutine ...>" when those are collected (even at
-interpreter exit). `contained()` drops these during a checkpoint operation, and `after_failure()`
+interpreter exit), and TensorStore's callbacks into an event loop that orbax has closed, which
+its threads print through `sys.excepthook` (asyncio's `call_soon_threadsafe`: "RuntimeError: Event
+loop is closed", from a thread that is not the main one). `contained()` drops these during a checkpoint operation, and `after_failure()`
 keeps dropping them for the rest of the process once one has failed. Every filter drops only a
 report whose traceback or text comes from orbax or TensorStore; any other thread's exception,
 asyncio error, unraisable error or output goes where it always goes. Nothing swaps
@@ -43,6 +45,14 @@ def from_sources(exc: BaseException | None = None, *texts) -> bool:
         s in str(t).lower() for t in texts for s in SOURCES)
 
 
+def closed_loop_callback(exc: BaseException | None) -> bool:
+    """TensorStore's callback into orbax's closed event loop: 'Event loop is closed' raised by
+    asyncio's call_soon_threadsafe in a thread other than the main one."""
+    return (isinstance(exc, RuntimeError) and "Event loop is closed" in str(exc)
+            and threading.current_thread() is not threading.main_thread()
+            and any(f.endswith(("asyncio/base_events.py", "asyncio\\base_events.py")) for f in _frames(exc)))
+
+
 class _AsyncioFilter(logging.Filter):
     """asyncio's records of orbax's or TensorStore's tasks (never retrieved, or failed callbacks)."""
 
@@ -61,20 +71,26 @@ def _install() -> None:
         _installed["count"] += 1
         if _installed["hooks"] is not None:
             return
-        previous_unraisable, previous_thread = sys.unraisablehook, threading.excepthook
+        previous_unraisable, previous_thread, previous_except = sys.unraisablehook, threading.excepthook, sys.excepthook
 
         def unraisable(report):
-            if from_sources(report.exc_value, repr(report.object)):
+            if from_sources(report.exc_value, repr(report.object)) or closed_loop_callback(report.exc_value):
                 return
             previous_unraisable(report)
 
         def thread_exception(args):
-            if from_sources(args.exc_value):
+            if from_sources(args.exc_value) or closed_loop_callback(args.exc_value):
                 return
             previous_thread(args)
-        sys.unraisablehook, threading.excepthook = unraisable, thread_exception
+
+        def except_hook(kind, value, tb):   # what C++ threads print with PyErr_Print
+            if from_sources(value) or closed_loop_callback(value):
+                return
+            previous_except(kind, value, tb)
+        sys.unraisablehook, threading.excepthook, sys.excepthook = unraisable, thread_exception, except_hook
         logging.getLogger("asyncio").addFilter(_FILTER)
-        _installed["hooks"] = (unraisable, thread_exception, previous_unraisable, previous_thread)
+        _installed["hooks"] = (unraisable, thread_exception, except_hook, previous_unraisable, previous_thread,
+                               previous_except)
 
 
 def _uninstall() -> None:
@@ -83,12 +99,14 @@ def _uninstall() -> None:
         hooks = _installed["hooks"]
         if _installed["count"] > 0 or _installed["forever"] or hooks is None:
             return
-        unraisable, thread_exception, previous_unraisable, previous_thread = hooks
+        unraisable, thread_exception, except_hook, previous_unraisable, previous_thread, previous_except = hooks
         # Put back what was there, unless someone replaced our hook meanwhile (then theirs stays).
         if sys.unraisablehook is unraisable:
             sys.unraisablehook = previous_unraisable
         if threading.excepthook is thread_exception:
             threading.excepthook = previous_thread
+        if sys.excepthook is except_hook:
+            sys.excepthook = previous_except
         logging.getLogger("asyncio").removeFilter(_FILTER)
         _installed["hooks"] = None
 

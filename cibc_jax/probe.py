@@ -7,7 +7,9 @@ agent's heads read (`policy_features`), from a checkpoint of any agent, on a CPU
 - states: `--states` physics states (default 512) along the run's own deterministic policy in
   default colours, over `--episodes` episodes per seed (the run's task and image settings);
 - style changes: the states of a quarter of the episodes rendered again, from the same physics,
-  under `--settings` DMC-GB settings of `--colors` (hard or easy): only the pixels change;
+  under 8 DMC-GB settings of `--colors` (hard or easy), and 32 of them under all `--settings`
+  (default 32; the style regression needs more settings than the 12 colour numbers it predicts):
+  only the pixels change;
 - content changes: pairs of different states in default colours.
 
 Figures, per seed and as mean ± 95% interval over seeds (Student t), for the trained encoder and a
@@ -39,7 +41,7 @@ import numpy as np
 
 from cibc_jax import _startup  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 
-from cibc_jax.probe_stats import METRICS, STYLE_FOLDS, figures, summary
+from cibc_jax.probe_stats import METRICS, SHIFT_SETTINGS, STYLE_FOLDS, STYLE_STATES, figures, summary
 
 LABELS = {"style_sensitivity": "style sensitivity", "content_r2_default": "content R² (default colours)",
           "content_r2_shifted": "content R² (shifted colours)", "style_r2": "style R² (held-out settings)"}
@@ -49,7 +51,7 @@ LABELS = {"style_sensitivity": "style sensitivity", "content_r2_default": "conte
 class ProbeSettings:
     states: int = 512
     episodes: int = 8
-    settings: int = 16
+    settings: int = 32
     colors: str = "hard"
     seed: int = 0
 
@@ -64,6 +66,8 @@ class ProbeSettings:
             raise ConfigError(f"the probe needs at least 2 states per episode: --states >= {2 * self.episodes}")
         if self.settings < STYLE_FOLDS:
             raise ConfigError(f"the probe needs at least {STYLE_FOLDS} colour settings, got {self.settings}")
+        if self.settings > 100:
+            raise ConfigError(f"DMC-GB's sets have 100 settings; --settings {self.settings} is more")
 
 
 # ------------------------------------------------------------------------------------ the programs
@@ -139,21 +143,26 @@ class Prober:
             e = np.repeat(np.arange(st.episodes), self.per_episode)
             stack = self._stacks({"qpos": qpos, "qvel": qvel, **{f"task/{n}": v for n, v in task.items()}}, s, e, t)
             held = np.isin(e, np.arange(st.episodes)[-max(1, st.episodes // 4):])   # the last quarter's episodes
-            out.append({"stack": stack, "episode": e, "held": held,
+            styled = np.sort(rng.choice(int(held.sum()), min(STYLE_STATES, int(held.sum())), replace=False))
+            out.append({"stack": stack, "episode": e, "held": held, "styled": styled,
                         "physics": np.concatenate([stack["qpos"][:, -1], stack["qvel"][:, -1]], axis=-1)})
         return out
 
-    def observations(self, state: dict) -> tuple[np.ndarray, np.ndarray]:
-        """uint8 (N, H, W, 3k) of every state in default colours, and (K, M, H, W, 3k) of the held-out
-        states (`state["held"]`) in each setting."""
-        stack = state["stack"]
+    def _renders(self, stack: dict, rows) -> np.ndarray:
+        """uint8 (len(rows), M, H, W, 3k): the states of `stack` in each palette row."""
         task = {n[len("task/"):]: v for n, v in stack.items() if n.startswith("task/")}
+        return np.stack([np.asarray(self._render(stack["qpos"], stack["qvel"], task, np.int32(row))) for row in rows])
+
+    def observations(self, state: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """uint8 observations (..., H, W, 3k): every state in default colours (N); the held-out states
+        (`state["held"]`) in the first SHIFT_SETTINGS settings (K', M); `state["styled"]` of them in
+        every setting (K, M')."""
+        stack = state["stack"]
+        default = self._renders(stack, self.rows[:1])[0]
         held = {n: v[state["held"]] for n, v in stack.items()}
-        held_task = {n[len("task/"):]: v for n, v in held.items() if n.startswith("task/")}
-        default = np.asarray(self._render(stack["qpos"], stack["qvel"], task, np.int32(self.rows[0])))
-        shifted = np.stack([np.asarray(self._render(held["qpos"], held["qvel"], held_task, np.int32(row)))
-                            for row in self.rows[1:]])
-        return default, shifted
+        shifted = self._renders(held, self.rows[1:1 + SHIFT_SETTINGS])
+        styled = self._renders({n: v[state["styled"]] for n, v in held.items()}, self.rows[1:])
+        return default, shifted, styled
 
     def features(self, policy, obs: np.ndarray, chunk: int = 256) -> np.ndarray:
         """float (..., D) features of uint8 observations (..., H, W, C), in chunks."""
@@ -167,14 +176,13 @@ class Prober:
 
         out = {"trained": []} if untrained is None else {"trained": [], "untrained": []}
         for s, state in enumerate(self.states(policies)):
-            default, shifted = self.observations(state)
+            observed = self.observations(state)
             for kind, stacked in (("trained", policies), ("untrained", untrained)):
                 if stacked is None:
                     continue
                 policy = jax.tree.map(lambda x: x[s], stacked)
-                out[kind].append(figures(self.features(policy, default), self.features(policy, shifted),
-                                         state["physics"], self.colours, state["held"],
-                                         np.random.default_rng([self.settings.seed, s, 1])))
+                out[kind].append(figures(*[self.features(policy, o) for o in observed], state["physics"],
+                                         self.colours, state["held"], np.random.default_rng([self.settings.seed, s, 1])))
         return out
 
 
@@ -185,6 +193,41 @@ def untrained_policies(cfg, agent, env, seeds_count: int):
     from cibc_jax import loop, seeds
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 104729), seeds_count)
     return loop.policies(agent, seeds.init_seeds(agent, keys, env.observation_shape, env.action_size), seeds_count)
+
+
+class TrainingProbe:
+    """`--probe-every FRAMES` inside training: at the first evaluation point at or after each multiple
+    of FRAMES (frame 0 and the end included), the probe of the policies the evaluation freezes
+    there, as a row {"kind": "probe", ...} with each figure per seed. It reads the carry and nothing
+    else: no key, no state of the run changes (the rows are the same without it)."""
+
+    def __init__(self, cfg, agent, schedule, done_iterations=()):
+        self.cfg, self.agent, self.schedule = cfg, agent, schedule
+        self.done = set(done_iterations)
+        self.settings = ProbeSettings(cfg.probe_states, max(2, min(8, cfg.probe_states // 2)), cfg.probe_settings,
+                                      cfg.probe_colors, cfg.seed)
+        self.prober = None
+        every = cfg.probe_every
+        points = schedule.eval_iterations
+        frames = [schedule.frames(i) for i in points]
+        self.due = {points[0], points[-1]} | {points[j] for j in range(len(points))
+                                               if j and frames[j] // every > frames[j - 1] // every}
+
+    def rows_at(self, iteration: int, carry) -> list[dict]:
+        """[the probe's row] where `iteration` is due and not yet probed, else []."""
+        from cibc_jax import loop
+        if iteration not in self.due or iteration in self.done:
+            return []
+        if self.prober is None:
+            self.prober = Prober(self.cfg, self.agent, self.settings)
+        started = time.perf_counter()
+        measured = self.prober.measure(loop.policies(self.agent, carry.agents, self.cfg.seeds))["trained"]
+        self.done.add(iteration)
+        row = {"kind": "probe", "iteration": int(iteration), "frames": int(self.schedule.frames(iteration)),
+               "logged_at": int(iteration), "seconds": time.perf_counter() - started}
+        for name in METRICS:
+            row[name] = [None if not np.isfinite(m[name]) else float(m[name]) for m in measured]
+        return [row]
 
 
 # ------------------------------------------------------------------------------------ the command

@@ -10,6 +10,7 @@ METRICS = ("style_sensitivity", "content_r2_default", "content_r2_shifted", "sty
 LAMBDAS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)   # ridge penalties, times the mean kernel diagonal
 STYLE_FOLDS = 4
 STYLE_STATES = 32    # held-out states whose renders in every setting the style regression sees
+SHIFT_SETTINGS = 8   # the settings the sensitivity and the shifted content R² render the held-out states in
 
 def style_sensitivity(default: np.ndarray, shifted: np.ndarray, pairs: np.ndarray) -> float:
     """mean_{i,k} ||f(x_i^k) - f(x_i)||² / mean_i ||f(x_i) - f(x_pairs[i])||² for features `default`
@@ -65,25 +66,26 @@ def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, tests: list[tuple[np.ndar
     return [r2(y, (x @ x_train.T) @ alpha, np.zeros(y_train.shape[1])) for x, y in zip(x_tests, y_tests)]
 
 
-def figures(default: np.ndarray, shifted: np.ndarray, physics: np.ndarray, colours: np.ndarray,
-            held: np.ndarray, rng: np.random.Generator) -> dict:
-    """The probe's four figures for one encoder: features `default` (N, D) of every state in
-    default colours and `shifted` (K, M, D) of the `held` states (a mask of N, M of them: the
-    episodes the content regression does not fit on) in each of K settings; targets `physics`
-    (N, P) and the settings' `colours` (K, C)."""
+def figures(default: np.ndarray, shifted: np.ndarray, styled: np.ndarray, physics: np.ndarray,
+            colours: np.ndarray, held: np.ndarray, rng: np.random.Generator) -> dict:
+    """The probe's four figures for one encoder, from its features of
+    `default` (N, D): every state in default colours;
+    `shifted` (K', M, D): the `held` states (a mask of N, M of them: the episodes the content
+        regression does not fit on) in each of the first K' settings;
+    `styled` (K, M', D): a few states in each of all K settings (the style regression's samples),
+    with targets `physics` (N, P) and the K settings' `colours` (K, C)."""
     n, k = default.shape[0], shifted.shape[0]
     pairs = (np.arange(n) + rng.integers(1, n, n)) % n          # another state for each
     content_default, content_shifted = ridge_r2(
         default[~held], physics[~held],
         [(default[held], physics[held]), (shifted.reshape(-1, shifted.shape[-1]), np.tile(physics[held], (k, 1)))])
-    fold = np.arange(k) % STYLE_FOLDS
-    some = shifted[:, rng.choice(shifted.shape[1], min(STYLE_STATES, shifted.shape[1]), replace=False)]
-    y = np.repeat(colours[:, None], some.shape[1], axis=1)     # (K, M', C)
+    fold = np.arange(styled.shape[0]) % STYLE_FOLDS
+    y = np.repeat(colours[:, None], styled.shape[1], axis=1)     # (K, M', C)
     style = []
     for f in range(STYLE_FOLDS):
         train, test = fold != f, fold == f
-        (score,) = ridge_r2(some[train].reshape(-1, some.shape[-1]), y[train].reshape(-1, y.shape[-1]),
-                            [(some[test].reshape(-1, some.shape[-1]), y[test].reshape(-1, y.shape[-1]))])
+        (score,) = ridge_r2(styled[train].reshape(-1, styled.shape[-1]), y[train].reshape(-1, y.shape[-1]),
+                            [(styled[test].reshape(-1, styled.shape[-1]), y[test].reshape(-1, y.shape[-1]))])
         style.append(score)
     sensitivity = np.mean(np.sum((shifted - default[held][None]) ** 2, axis=-1)) / max(
         np.mean(np.sum((default - default[pairs]) ** 2, axis=-1)), 1e-30)

@@ -309,7 +309,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
                            frames=schedule.frames(newest[0]), checkpoint=newest[1], abandoned=True)
     finally:
         stop.message = stopping.StopRequests.MESSAGE
-    host = _Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress, stop_after_iterations)
+    host = _Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress, stop_after_iterations,
+                 agent)
     if stop.requested:  # between the build and the first chunk: nothing ran
         return host.result(complete=False)
     try:
@@ -394,7 +395,7 @@ class _Host:
     rows, checkpoints and stops. `chunk` runs one chunk and says whether another follows."""
 
     def __init__(self, cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress,
-                 stop_after_iterations):
+                 stop_after_iterations, agent=None):
         self.cfg, self.schedule, self.env, self.run, self.say, self.stop, self.events = (
             cfg, schedule, env, run, say, stop, events)
         self.carry, self.checkpoint = carry, checkpoint
@@ -409,6 +410,10 @@ class _Host:
         self.bar = timeleft.Bar(schedule.frames(schedule.total_iterations), schedule.frames(self.iteration), progress)
         self.end = schedule.total_iterations if stop_after_iterations is None else min(
             schedule.total_iterations, self.iteration + stop_after_iterations)
+        self.probing = None
+        if cfg.probe_every and agent is not None:   # the style-bias probe beside the evaluations
+            from cibc_jax.probe import TrainingProbe
+            self.probing = TrainingProbe(cfg, agent, schedule, {r["iteration"] for r in run.read_rows("probe")})
 
     def complete(self) -> bool:
         return self.iteration == self.schedule.total_iterations and not loop.evaluations_in_flight(self.carry)
@@ -421,6 +426,8 @@ class _Host:
     def chunk(self, compiled, reset_stats) -> bool:
         """One chunk: run it, say how it went, log its rows, checkpoint where due. False: the run ends here."""
         training = self.iteration < self.end
+        if self.probing is not None:   # the policies this point's evaluation freezes
+            self._write_rows(self.probing.rows_at(self.iteration, self.carry))
         if not training and not (self.iteration == self.schedule.total_iterations
                                  and loop.evaluations_in_flight(self.carry)):
             return False
@@ -518,12 +525,18 @@ class _Host:
             new_rows.insert(0, row)
             self.carry = reset_stats(self.carry)
             self.interval_start, self.interval_iteration = now, self.iteration
+        self._write_rows(new_rows)
+
+    def _write_rows(self, new_rows: list) -> None:
+        """Rows to metrics.jsonl, TensorBoard and this call's list; the curve redrawn after an evaluation or a probe."""
+        if not new_rows:
+            return
         self.run.append_rows(new_rows)
         if self.events is not None:
             with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb")):
                 self.events.rows(new_rows)
         self.rows += new_rows
-        if any(r["kind"] == "eval" for r in new_rows):
+        if any(r["kind"] in ("eval", "probe") for r in new_rows):
             with diskfull.writing(rd.CURVE, self.run.path):
                 artefacts.learning_curve(self.run.path)
 

@@ -163,7 +163,9 @@ PY
   cp "$run/config.json" "$run/metrics.jsonl" "$rec/" 2>/dev/null
   python3 "$here/run_summary.py" "$run" --json "$rec/run_summary.json" > "$res/logs/$name.summary.txt" 2>&1
   python3 "$here/plot.py" "$run" --out "$rec/curve.png" >> "$res/logs/$name.summary.txt" 2>&1
-  tail -n 3 "$log"; cat "$res/logs/$name.summary.txt"
+  # The encoder's style-bias probe of the final checkpoint (checkpoints stay on the device; its JSON travels).
+  timeout ${PROBE_SECONDS:-240} python3 -m cibc_jax.probe "$run" --out "$rec" > "$res/logs/$name.probe.txt" 2>&1
+  tail -n 3 "$log"; cat "$res/logs/$name.summary.txt" "$res/logs/$name.probe.txt"
 }
 
 if [ $mode = steps ]; then

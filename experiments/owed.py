@@ -43,8 +43,10 @@ class Entry:
         """A run's record is a directory under results/ (config.json, metrics.jsonl, ...)."""
         return self.record.startswith("results/") and not any(c in self.record for c in "*?[")
 
+    probe: float = 0.0   # minutes of the style-bias probe after a run
+
     def seconds_needed(self, margin: float) -> float:
-        return (self.minutes + self.compile) * 60.0 * (1.0 + margin)
+        return (self.minutes + self.compile + (self.probe if self.is_run else 0.0)) * 60.0 * (1.0 + margin)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +64,7 @@ def load(path: str = DEFAULT_OWED) -> Owed:
     except (OSError, tomllib.TOMLDecodeError) as err:
         raise OwedError(f"cannot read the owed list {path}: {err}") from None
     compile_default = float(data.get("compile_minutes", 2.5))
+    probe_minutes = float(data.get("probe_minutes", 0.0))
     entries, names = [], set()
     for i, raw in enumerate(data.get("entry", [])):
         missing = [k for k in ("name", "command", "minutes", "record") if k not in raw]
@@ -71,7 +74,8 @@ def load(path: str = DEFAULT_OWED) -> Owed:
             raise OwedError(f"{path}: two entries are named {raw['name']}")
         names.add(raw["name"])
         entries.append(Entry(str(raw["name"]), str(raw["command"]), float(raw["minutes"]), str(raw["record"]),
-                             float(raw.get("compile", compile_default)), str(raw.get("basis", ""))))
+                             float(raw.get("compile", compile_default)), str(raw.get("basis", "")),
+                             float(raw.get("probe", probe_minutes))))
     bench = tuple((str(b["step"]), float(b.get("share", 1.0)), str(b.get("what", ""))) for b in data.get("bench", []))
     return Owed(tuple(entries), bench, float(data.get("bench_seconds", 300)), float(data.get("margin", 0.15)))
 

@@ -76,6 +76,14 @@ def full(self, path, *args, **kwargs):   # orbax's reports of the fault, then Te
     logging.getLogger("absl").error("orbax: writing failed at length")
     worker = threading.Thread(target=lambda: (_ for _ in ()).throw(orbax_error()))
     worker.start(); worker.join()
+    def callback_into_a_closed_loop():   # as TensorStore's threads do, printing with PyErr_Print
+        loop = asyncio.new_event_loop(); loop.close()
+        try:
+            loop.call_soon_threadsafe(print)
+        except RuntimeError:
+            sys.excepthook(*sys.exc_info())
+    callback = threading.Thread(target=callback_into_a_closed_loop)
+    callback.start(); callback.join()
     print("another thread's output during the save", flush=True)
     raise orbax_error()
 ocp.StandardCheckpointer.save = full
@@ -114,7 +122,7 @@ def test_a_failed_save_leaves_no_partial_folder_and_quiets_orbax_alone(tmp_path)
     assert "line: disk full writing a checkpoint in " in out and "(needs about 24 bytes" in out
     assert "listing: ['iter_000000032']" in out
     assert "another thread's output during the save" in out
-    assert "orbax" not in err and "No space left" not in err, err
+    assert "orbax" not in err and "No space left" not in err and "Event loop is closed" not in err, err
     assert "ZeroDivisionError" in err and "KeyError: 'an unrelated task'" in err and "an unrelated asyncio error" in err
 
 

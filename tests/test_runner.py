@@ -135,14 +135,14 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
     # is the fresh run's and hits the compilation cache (a weakly typed leaf once made it recompile).
     avals = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype, getattr(x, "weak_type", False)), tree)  # noqa: E731
     assert avals(at_64) == avals(template)
+    # A resume that logs nothing (one iteration, then a stop) writes no event file, empty or not.
+    events = lambda: sorted(glob.glob(os.path.join(out, "tb", "*", "events.out.tfevents.*")))  # noqa: E731
+    before = events()
+    brief = runner.train(TINY, out, resume=True, progress=False, stop_after_iterations=1, say=lambda _: None)
+    assert brief.rows == [] and brief.checkpoint.endswith("iter_000000065") and events() == before
     second = runner.train(TINY, out, resume=True, progress=False, say=lambda _: None)
     assert second.complete
     assert as_logged(first.rows + second.rows) == as_logged(full.rows)
-    # A resume that logs nothing more (the run is complete) writes no event file, empty or not.
-    events = lambda: sorted(glob.glob(os.path.join(out, "tb", "*", "events.out.tfevents.*")))  # noqa: E731
-    before = events()
-    third = runner.train(TINY, out, resume=True, progress=False, say=lambda _: None)
-    assert third.rows == [] and events() == before
     # Evaluation 1 ran the agent exactly as it was after iteration 64 (in cohort slot 1 % 2).
     final, _ = rd.RunDir(out).restore(template, TINY)
     frozen = jax.tree.map(lambda x: x[:, 1], final.evals.policy)
@@ -358,6 +358,22 @@ def _events(directory):
     return out
 
 
+def test_probe_reads_a_checkpoint_and_writes_its_record_in_minutes(full_run, tmp_path, capsys):
+    """`python -m cibc_jax.probe RUN` on the tiny run's newest checkpoint: the trained and the untrained
+    encoder's figures per seed, the summary, a table. (Its time: docs/BENCHMARKS.md.)"""
+    from cibc_jax import probe
+    from cibc_jax.probe_stats import METRICS
+    out, _ = full_run
+    assert probe.main([out, "--states", "128", "--settings", "8", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "probe_2048.json").read_text())
+    assert record["frames"] == 2048 and record["agent"] == "sac" and record["cibc"] == {"style": True, "content": True}
+    for kind in ("trained", "untrained"):
+        assert len(record["per_seed"][kind]) == TINY.seeds and set(record["summary"][kind]) == set(METRICS)
+    text = capsys.readouterr().out
+    assert "style sensitivity" in text and "untrained" in text and "wrote" in text
+    assert probe.main([out, "--checkpoint", "999"]) == 2 and "no checkpoint at 999 frames" in capsys.readouterr().err
+
+
 def test_tensorboard_events_hold_each_seeds_scalars_and_the_pictures(full_run):
     out, result = full_run
     seed0, seed1 = (_events(os.path.join(out, "tb", f"seed_{s}")) for s in (0, 1))
@@ -372,7 +388,9 @@ def test_tensorboard_events_hold_each_seeds_scalars_and_the_pictures(full_run):
 
 # ---- evaluation under DMC-GB's colour shifts (`--eval-colors`): the tiny run with eval_colors=("hard",),
 # stopped after 64 iterations and resumed, against the plain tiny run above.
-CFG = dataclasses.replace(TINY, eval_colors=("hard",))
+# The colour run also probes its encoder at every evaluation (cibc_jax.probe, small): beside the
+# evaluations, neither changes learning (the first test below).
+CFG = dataclasses.replace(TINY, eval_colors=("hard",), probe_every=1024, probe_states=16, probe_settings=4)
 SHIFTED = "eval_return_color_hard"
 
 
@@ -391,7 +409,26 @@ def test_shifted_evaluation_leaves_learning_and_the_default_evaluation_alone(ful
     stop and a resume."""
     _, plain = full_run
     _, rows = colour_run
-    assert as_logged([{k: v for k, v in r.items() if k != SHIFTED} for r in rows]) == as_logged(plain.rows)
+    assert as_logged([{k: v for k, v in r.items() if k != SHIFTED} for r in rows if r["kind"] != "probe"]) == \
+        as_logged(plain.rows)
+
+
+def test_the_probe_beside_the_evaluations_reaches_rows_tensorboard_and_the_curve(colour_run):
+    """--probe-every 1024: a probe row at frames 0, 1024 and 2048 (one through the stop and resume),
+    each figure per seed, in metrics.jsonl, TensorBoard and a second panel of curve.png."""
+    from PIL import Image
+
+    from cibc_jax.probe_stats import METRICS
+    out, rows = colour_run
+    probes = sorted((r for r in rd.read_rows(out, "probe")), key=lambda r: r["frames"])
+    assert [r["frames"] for r in probes] == [0, 1024, 2048] and probes == sorted(
+        (r for r in rows if r["kind"] == "probe"), key=lambda r: r["frames"])
+    for r in probes:
+        assert all(len(r[m]) == TINY.seeds for m in METRICS)
+        assert all(v is None or np.isfinite(v) for m in METRICS for v in r[m])
+    tags = {tag for tag, _, _ in _events(os.path.join(out, "tb", "seed_1"))}
+    assert {f"probe/{m}" for m in METRICS} <= tags
+    assert Image.open(os.path.join(out, rd.CURVE)).size[1] > 800    # two panels (one is about 500 px high)
 
 
 def test_each_evaluation_reports_the_shift_per_seed_everywhere(colour_run):
