@@ -258,6 +258,41 @@ def shift_table(records: list[Record]) -> list[str]:
     return lines
 
 
+PROBE_COLUMNS = ("style_sensitivity", "content_r2_default", "content_r2_shifted", "style_r2")
+
+
+def probe_records(records: list[Record]) -> list[tuple[Record, dict]]:
+    """(record, probe JSON) for every probe_<frames>.json (cibc_jax.probe) in the records' directories."""
+    import glob
+    out = []
+    for r in records:
+        for path in sorted(glob.glob(os.path.join(r.path, "probe_*.json"))):
+            probe = read_json(path)
+            if probe.get("summary"):
+                out.append((r, probe))
+    return out
+
+
+def probe_table(records: list[Record]) -> list[str]:
+    """Each probe's figures (trained and untrained encoder), mean ± 95% interval over seeds."""
+    found = probe_records(records)
+    if not found:
+        return ["No probe yet."]
+    lines = ["| task | scale | setting | variant | frames | encoder | style sensitivity | content R² (default) | "
+             "content R² (shifted) | style R² | n |", "|---" * 11 + "|"]
+    order = sorted(found, key=lambda rp: (rp[0].task, not rp[0].cpu, rp[0].setting, rp[1]["frames"], rp[0].variant))
+    for r, probe in order:
+        for kind in ("trained", "untrained"):
+            figures = probe["summary"].get(kind)
+            if not figures:
+                continue
+            cells = [f"{figures[m]['mean']:.3g} ± {figures[m]['ci95']:.2g}" for m in PROBE_COLUMNS]
+            n = figures[PROBE_COLUMNS[0]]["n"]
+            lines.append(f"| {r.task} | {'CPU' if r.cpu else 'GPU'} | {r.setting} | {column_title(r.variant)} | "
+                         f"{probe['frames'] // 1000}k | {kind} | " + " | ".join(cells) + f" | {n} |")
+    return lines
+
+
 def cell(values: np.ndarray) -> str:
     from cibc_jax.artefacts import mean_and_ci
 
@@ -378,6 +413,16 @@ def build(root: str, out: str, plots: str | None) -> str:
               "others as in the table above). SODA and SVEA train with extra augmentation (overlays, random "
               "convolutions); CURL, RAD, DrQ and PAD, like CIBC, do not.", ""]
     lines += shift_table(gpu)
+    lines += [""]
+    lines += ["## Style bias of the encoder", "",
+              "`python -m cibc_jax.probe` on a run's checkpoint (DESIGN.md, 'The style-bias probe'): the trained "
+              "encoder and a freshly initialised one of the same agent on the same states. Style sensitivity: "
+              "the squared feature distance a DMC-GB colour change causes over the one a change of state causes "
+              "(0: style ignored). Content R²: ridge from features to the physics state, fitted on some "
+              "episodes in default colours, on held-out episodes in default and in shifted colours (0: no better "
+              "than the mean; far below 0: the fit does not carry over). Style R²: ridge to the setting's "
+              "colours, on held-out settings. Mean ± Student-t 95% interval over seeds, n = seeds.", ""]
+    lines += probe_table(records)
     lines += [""]
     lines += ["## CPU-scale learning check", "",
               "A small set-up trained on a CPU to show that the loop learns at all (reward, termination and "

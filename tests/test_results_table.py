@@ -162,3 +162,25 @@ def test_dreamerv2_is_read_by_interpolation_and_figure3_has_the_planet_six(tmp_p
     from scipy import stats
     half = stats.t.ppf(0.975, 2) * 10.0 / np.sqrt(3)
     assert f"110 ± {half:.0f} (n=3)" in figure3
+
+
+def test_style_bias_section_lists_each_probe_with_the_untrained_encoder(tmp_path):
+    root = tmp_path / "results"
+    full, base = root / "cpu" / "cartpole_balance" / "full", root / "cpu" / "cartpole_balance" / "base"
+    _record(str(full), "cartpole_balance", {60_000: [400.0, 420.0]})
+    _record(str(base), "cartpole_balance", {60_000: [380.0, 390.0]}, style=False, content=False)
+
+    def probe(path, frames, sensitivity):
+        figures = {m: {"mean": sensitivity if m == "style_sensitivity" else 0.5, "ci95": 0.1, "n": 3}
+                   for m in results_table.PROBE_COLUMNS}
+        (path / f"probe_{frames}.json").write_text(json.dumps(
+            {"frames": frames, "summary": {"trained": figures, "untrained": {**figures, "style_sensitivity": {
+                "mean": 9.0, "ci95": 1.0, "n": 3}}}}))
+    probe(full, 60000, 1.25)
+    probe(base, 60000, 2.5)
+    text = results_table.build(str(root), str(tmp_path / "RESULTS.md"), None)
+    section = text[text.index("## Style bias of the encoder"):text.index("## CPU-scale")]
+    rows = [line for line in section.splitlines() if line.startswith("| cartpole_balance")]
+    assert len(rows) == 4 and all("| CPU |" in r and "| 60k |" in r for r in rows)
+    assert any("| trained | 1.25 ± 0.1 |" in r for r in rows) and any("| trained | 2.5 ± 0.1 |" in r for r in rows)
+    assert sum("| untrained | 9 ± 1 |" in r for r in rows) == 2
