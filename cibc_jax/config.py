@@ -287,7 +287,7 @@ class TrainConfig:
         for name in ("height", "width"):
             if getattr(self, name) < smallest:
                 need = (f"CURL's {smallest}x{smallest} crop needs it" if isinstance(self.agent, CURLConfig)
-                        else f"the encoder's 3x3 convs need it")
+                        else "the encoder's 3x3 convs need it")
                 raise ConfigError(f"{name} must be >= {smallest} ({need}), got {getattr(self, name)}")
         _literal_choices(self)
         from cibc_jax.envs.colors import NAMES as COLOR_SETS

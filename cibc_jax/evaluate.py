@@ -48,7 +48,7 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
     import jax.numpy as jnp
     import numpy as np
 
-    from cibc_jax import artefacts, diskfull, envs, loop, seeds
+    from cibc_jax import artefacts, diskfull, envs, loop
     from cibc_jax import run_dir as rd
     from cibc_jax.agent import make_agent
     from cibc_jax.config import ConfigError
@@ -70,20 +70,9 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
             "the run directory is read-only; pass --out DIR to write it elsewhere" if out is None
             else "the directory is read-only; pass another --out"))
     schedule = make_schedule(cfg)
-    iteration = None
-    if frames is not None:
-        available = {schedule.frames(i): i for i, _ in run.checkpoints()}
-        if frames not in available:
-            raise rd.CheckpointError(f"no checkpoint at {frames} frames in {run.checkpoint_dir}; there are: "
-                                     + (", ".join(str(f) for f in sorted(available)) or "none"))
-        iteration = available[frames]
     agent = make_agent(cfg)
     env = envs.make(cfg.task, **env_kwargs(cfg, colors))
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
-    template = jax.eval_shape(lambda k: seeds.init_seeds(agent, k, env.observation_shape, env.action_size), keys)
-    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template)
-    agents, iteration = run.restore(template, cfg, warn=say, part="agents", iteration=iteration,
-                                    quarantine=False)
+    agents, iteration = restore_agents(run, cfg, agent, env, frames, say)
     at_frames = schedule.frames(iteration)
     n = int(episodes or cfg.eval_episodes)
 
@@ -110,6 +99,30 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
             artefacts.video(gif, video_frames, env.control_timestep * env.action_repeat)
             record["written"].append(gif)
     return record
+
+
+def restore_agents(run, cfg, agent, env, frames: int | None = None, say=print):
+    """(the agents of every seed, the iteration) of the run's checkpoint at `frames` (default: the newest
+    intact one), read alone (no replay buffer); CheckpointError naming those there are where none is."""
+    import jax
+    import numpy as np
+
+    from cibc_jax import run_dir as rd
+    from cibc_jax import seeds
+    from cibc_jax.schedule import make_schedule
+
+    iteration = None
+    if frames is not None:
+        schedule = make_schedule(cfg)
+        available = {schedule.frames(i): i for i, _ in run.checkpoints()}
+        if frames not in available:
+            raise rd.CheckpointError(f"no checkpoint at {frames} frames in {run.checkpoint_dir}; there are: "
+                                     + (", ".join(str(f) for f in sorted(available)) or "none"))
+        iteration = available[frames]
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
+    template = jax.eval_shape(lambda k: seeds.init_seeds(agent, k, env.observation_shape, env.action_size), keys)
+    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template)
+    return run.restore(template, cfg, warn=say, part="agents", iteration=iteration, quarantine=False)
 
 
 def env_kwargs(cfg, colors: str | None = None) -> dict:

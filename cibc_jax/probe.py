@@ -239,9 +239,10 @@ def probe_run(run_path: str, frames: int | None = None, settings: ProbeSettings 
     import jax
     import jax.numpy as jnp
 
-    from cibc_jax import diskfull, envs, loop, seeds
+    from cibc_jax import diskfull, envs, loop
     from cibc_jax import run_dir as rd
     from cibc_jax.agent import make_agent
+    from cibc_jax.evaluate import restore_agents
     from cibc_jax.schedule import make_schedule
 
     run = rd.RunDir(run_path)
@@ -249,21 +250,11 @@ def probe_run(run_path: str, frames: int | None = None, settings: ProbeSettings 
         raise rd.RunDirError(f"{run_path} has no config.json; is it a run directory?")
     cfg = run.read_config()
     schedule = make_schedule(cfg)
-    iteration = None
-    if frames is not None:
-        available = {schedule.frames(i): i for i, _ in run.checkpoints()}
-        if frames not in available:
-            raise rd.CheckpointError(f"no checkpoint at {frames} frames in {run.checkpoint_dir}; there are: "
-                                     + (", ".join(str(f) for f in sorted(available)) or "none"))
-        iteration = available[frames]
     agent = make_agent(cfg)
     if not hasattr(agent, "policy_features"):
         raise TypeError(f"{type(agent).__name__} has no policy_features(policy, obs): nothing to probe")
     env = envs.make(cfg.task, **cfg.env_kwargs(training=False))
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
-    template = jax.eval_shape(lambda k: seeds.init_seeds(agent, k, env.observation_shape, env.action_size), keys)
-    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template)
-    agents, iteration = run.restore(template, cfg, warn=say, part="agents", iteration=iteration, quarantine=False)
+    agents, iteration = restore_agents(run, cfg, agent, env, frames, say)
     started = time.perf_counter()
     prober = Prober(cfg, agent, settings)
     per_seed = prober.measure(loop.policies(agent, jax.tree.map(jnp.asarray, agents), cfg.seeds),
