@@ -281,6 +281,8 @@ class TrainConfig:
                   "eval_episodes", "ckpt_every", "keep_checkpoints", "frame_stack")
         _at_least(self, 0, "init_steps", "action_repeat", "seed", "probe_every")
         _at_least(self, 4, "probe_states", "probe_settings")
+        if self.probe_settings > 100:
+            raise ConfigError(f"probe_settings must be <= 100 (DMC-GB's sets have 100 settings), got {self.probe_settings}")
         _positive(self, "updates_per_step", "chunk_seconds")
         agent_name(self.agent)
         smallest = self.agent.min_image_size()

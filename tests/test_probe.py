@@ -74,6 +74,11 @@ def test_bad_settings_are_one_line():
         probe.ProbeSettings(episodes=1)
     with pytest.raises(ConfigError, match="at least 4 colour settings"):
         probe.ProbeSettings(settings=2)
+    from tiny import TINY
+    for field, value, message in (("probe_settings", 101, "<= 100"), ("probe_states", 2, ">= 4"),
+                                  ("probe_every", -1, ">= 0")):
+        with pytest.raises(ConfigError, match=f"{field} must be {message}"):
+            dataclasses.replace(TINY, **{field: value})
 
 
 @pytest.mark.parametrize("name", ["sac", "drqv2", "curl"])
