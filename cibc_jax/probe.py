@@ -286,7 +286,7 @@ def table(record: dict) -> str:
         cells = []
         for k in kinds:
             m = record["summary"][k][name]
-            cells.append(f"{m['mean']:8.3f} ± {m['ci95']:<8.3f}")
+            cells.append(f"{m['mean']:8.3f} ± {m['ci95']:<8.3f}" if m["n"] > 1 else f"{m['mean']:8.3f} (1 seed)  ")
         lines.append(f"{LABELS[name]:32s}" + "".join(f"{c:>20s}" for c in cells))
     return "\n".join(lines)
 

@@ -286,7 +286,8 @@ def probe_table(records: list[Record]) -> list[str]:
             figures = probe["summary"].get(kind)
             if not figures:
                 continue
-            cells = [f"{figures[m]['mean']:.3g} ± {figures[m]['ci95']:.2g}" for m in PROBE_COLUMNS]
+            cells = [f"{figures[m]['mean']:.3g} ± {figures[m]['ci95']:.2g}" if figures[m]["n"] > 1
+                     else f"{figures[m]['mean']:.3g}" for m in PROBE_COLUMNS]
             n = figures[PROBE_COLUMNS[0]]["n"]
             lines.append(f"| {r.task} | {'CPU' if r.cpu else 'GPU'} | {r.setting} | {column_title(r.variant)} | "
                          f"{probe['frames'] // 1000}k | {kind} | " + " | ".join(cells) + f" | {n} |")
