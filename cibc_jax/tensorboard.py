@@ -43,7 +43,10 @@ class EventWriter:
         if self.writers[seed] is None:
             from tensorboardX import SummaryWriter
             writer = SummaryWriter(os.path.join(self.run_path, "tb", f"seed_{seed}"), flush_secs=30)
-            self._guard(writer.file_writer.event_writer._ev_writer)
+            # tensorboardX 2.6's writer thread calls its EventsWriter's write_event and flush.
+            events_writer = getattr(getattr(getattr(writer, "file_writer", None), "event_writer", None), "_ev_writer", None)
+            if events_writer is not None:
+                self._guard(events_writer)
             self.writers[seed] = writer
         return self.writers[seed]
 
