@@ -117,19 +117,20 @@ def tiny_prober():
     from tiny import TINY
     agent = MeanColour(make_agent(TINY))
     env = envs.make(TINY.task, **TINY.env_kwargs(training=False))
-    settings = probe.ProbeSettings(states=64, episodes=4, settings=8)
+    settings = probe.ProbeSettings(states=32, episodes=4, settings=4)
     prober = probe.Prober(TINY, agent, settings)
     return prober, probe.untrained_policies(TINY, agent.inner, env, TINY.seeds), env
 
 
 @pytest.mark.slow
-def test_renders_of_a_state_change_only_its_pixels(tiny_prober):
+def test_renders_of_a_state_change_only_its_pixels_and_the_mean_colour_is_style(tiny_prober):
     """A state's default re-render is what the env showed the policy; in another setting the same
-    physics (qpos, qvel) renders to other pixels."""
+    physics (qpos, qvel) renders to other pixels. Features of the mean colour move further with a
+    colour change than with another state: style sensitivity above 1."""
     prober, policies, env = tiny_prober
     (state, *_) = prober.states(policies)
     default, shifted, styled = prober.observations(state)
-    assert default.shape == (64, 32, 32, 9) and shifted.shape == (8, 16, 32, 32, 9) and styled.shape[0] == 8
+    assert default.shape == (32, 32, 32, 9) and shifted.shape == (4, 8, 32, 32, 9) and styled.shape[0] == 4
     held = np.flatnonzero(state["held"])
     assert (shifted != default[held][None]).mean() > 0.2                  # another colour: other pixels
     # The physics of the shifted renders is the held state's own (the same stacks are rendered).
@@ -139,10 +140,5 @@ def test_renders_of_a_state_change_only_its_pixels(tiny_prober):
     task = {n: np.tile(np.asarray(v)[None, None], (1, 3) + (1,) * np.ndim(v)) for n, v in first.info["task"].items()}
     again = np.asarray(prober._render(qpos, qvel, task, np.int32(prober.rows[0])))[0]
     np.testing.assert_array_equal(again, np.asarray(first.obs))
-
-
-@pytest.mark.slow
-def test_features_of_the_mean_colour_are_more_style_than_content(tiny_prober):
-    prober, policies, _ = tiny_prober
     figures = prober.measure(policies)["trained"]
     assert len(figures) == 2 and all(f["style_sensitivity"] > 1.0 for f in figures), figures

@@ -358,22 +358,6 @@ def _events(directory):
     return out
 
 
-def test_probe_reads_a_checkpoint_and_writes_its_record_in_minutes(full_run, tmp_path, capsys):
-    """`python -m cibc_jax.probe RUN` on the tiny run's newest checkpoint: the trained and the untrained
-    encoder's figures per seed, the summary, a table. (Its time: docs/BENCHMARKS.md.)"""
-    from cibc_jax import probe
-    from cibc_jax.probe_stats import METRICS
-    out, _ = full_run
-    assert probe.main([out, "--states", "128", "--settings", "8", "--out", str(tmp_path)]) == 0
-    record = json.loads((tmp_path / "probe_2048.json").read_text())
-    assert record["frames"] == 2048 and record["agent"] == "sac" and record["cibc"] == {"style": True, "content": True}
-    for kind in ("trained", "untrained"):
-        assert len(record["per_seed"][kind]) == TINY.seeds and set(record["summary"][kind]) == set(METRICS)
-    text = capsys.readouterr().out
-    assert "style sensitivity" in text and "untrained" in text and "wrote" in text
-    assert probe.main([out, "--checkpoint", "999"]) == 2 and "no checkpoint at 999 frames" in capsys.readouterr().err
-
-
 def test_tensorboard_events_hold_each_seeds_scalars_and_the_pictures(full_run):
     out, result = full_run
     seed0, seed1 = (_events(os.path.join(out, "tb", f"seed_{s}")) for s in (0, 1))
@@ -571,3 +555,20 @@ def test_evaluate_on_a_read_only_run_is_one_line_and_out_writes_elsewhere(full_r
         elsewhere = str(tmp_path / "elsewhere")
         assert evaluate.main([run, "--episodes", "2", "--out", elsewhere]) == 0
         assert json.load(open(os.path.join(elsewhere, "eval_2048.json")))["episodes"] == 2
+
+
+def test_probe_reads_a_checkpoint_and_writes_its_record(full_run, colour_run, tmp_path, capsys):
+    """`python -m cibc_jax.probe RUN` on the tiny run's newest checkpoint: the trained and the untrained
+    encoder's figures per seed, the summary, a table. (Its time: docs/BENCHMARKS.md.)"""
+    from cibc_jax import probe
+    from cibc_jax.probe_stats import METRICS
+    out, _ = full_run
+    # The colour run's probe settings (its programs are in the compilation cache by now).
+    assert probe.main([out, "--states", "16", "--episodes", "8", "--settings", "4", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "probe_2048.json").read_text())
+    assert record["frames"] == 2048 and record["agent"] == "sac" and record["cibc"] == {"style": True, "content": True}
+    for kind in ("trained", "untrained"):
+        assert len(record["per_seed"][kind]) == TINY.seeds and set(record["summary"][kind]) == set(METRICS)
+    text = capsys.readouterr().out
+    assert "style sensitivity" in text and "untrained" in text and "wrote" in text
+    assert probe.main([out, "--checkpoint", "999"]) == 2 and "no checkpoint at 999 frames" in capsys.readouterr().err

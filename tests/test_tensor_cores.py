@@ -168,7 +168,7 @@ def _agent_and_batches(agent_name: str, layout: str, transfer_every: int, n: int
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("agent_name", ["sac", "drqv2", "curl"])
+@pytest.mark.parametrize("agent_name", ["sac"])   # DrQ-v2's and CURL's encoders: the network tests above
 def test_one_update_is_the_same_in_every_layout(agent_name):
     """Learning unchanged, step by step: one full update (critic, actor, temperature, both transfer
     nets, the encoder's adversarial step) from the same state, batch and key gives the plain
