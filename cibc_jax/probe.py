@@ -19,7 +19,8 @@ freshly initialised one of the same agent on the same states (the untrained base
   setting over that between two different states (0: the features ignore style; 1: a colour change
   moves them as far as a new state does);
 - content R² (default / shifted): ridge regression from features to the standardised physics state
-  (qpos, qvel), fitted on the states of some episodes in default colours, R² on the other episodes'
+  as it shows (the bodies' world positions, which a hinge's full turns leave as they are, and
+  qvel), fitted on the states of some episodes in default colours, R² on the other episodes'
   states in default colours and in the shifted settings;
 - style R²: ridge regression from features to the setting's colours (floor, body, sky RGB),
   fitted on some settings' renders, R² on held-out settings (4 folds over the settings).
@@ -93,8 +94,9 @@ class Prober:
         greedy = seeds.act_seeds(cfg.seed_loop, agent, deterministic=True)
         default_set = jnp.asarray(env.color_ranges["default"], jnp.int32)
 
-        def physics(state):
-            return state.data.qpos, state.data.qvel, state.info["task"]
+        def physics(state):   # what re-renders a state, and its bodies' world positions (the targets)
+            xpos = state.data.xpos[..., 1:, :]   # (S, E, bodies but the world, 3)
+            return state.data.qpos, state.data.qvel, state.info["task"], xpos.reshape(xpos.shape[:-2] + (-1,))
 
         @jax.jit
         def rollout(policies, keys):   # keys (S, E) -> qpos (S, E, T + 1, nq), qvel, task state
@@ -128,24 +130,26 @@ class Prober:
         return {name: np.asarray(leaf)[s][e[:, None], times] for name, leaf in tree.items()}
 
     def states(self, policies) -> list[dict]:
-        """Per seed: the chosen states' physics stacks, targets (qpos, qvel) and episodes."""
+        """Per seed: the chosen states' physics stacks, the content targets (the bodies' world positions
+        and qvel) and episodes."""
         import jax
 
         st = self.settings
         seeds_count = jax.tree.leaves(policies)[0].shape[0]
         keys = jax.vmap(lambda s: jax.random.split(jax.random.fold_in(jax.random.PRNGKey(st.seed + 7919), s),
                                                    st.episodes))(np.arange(seeds_count))
-        qpos, qvel, task = jax.device_get(self._rollout(policies, keys))
+        qpos, qvel, task, xpos = jax.device_get(self._rollout(policies, keys))
         out, steps = [], qpos.shape[2]
         for s in range(seeds_count):
             rng = np.random.default_rng([st.seed, s])
             t = np.concatenate([np.sort(rng.choice(steps, self.per_episode, replace=False)) for _ in range(st.episodes)])
             e = np.repeat(np.arange(st.episodes), self.per_episode)
             stack = self._stacks({"qpos": qpos, "qvel": qvel, **{f"task/{n}": v for n, v in task.items()}}, s, e, t)
+            where = np.asarray(xpos)[s][e, t]
             held = np.isin(e, np.arange(st.episodes)[-max(1, st.episodes // 4):])   # the last quarter's episodes
             styled = np.sort(rng.choice(int(held.sum()), min(STYLE_STATES, int(held.sum())), replace=False))
             out.append({"stack": stack, "episode": e, "held": held, "styled": styled,
-                        "physics": np.concatenate([stack["qpos"][:, -1], stack["qvel"][:, -1]], axis=-1)})
+                        "physics": np.concatenate([where, stack["qvel"][:, -1]], axis=-1)})
         return out
 
     def _renders(self, stack: dict, rows) -> np.ndarray:

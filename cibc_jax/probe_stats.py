@@ -27,13 +27,13 @@ def _standardise(train: np.ndarray, *others: np.ndarray):
 
 
 def r2(y: np.ndarray, predicted: np.ndarray, reference_mean: np.ndarray) -> float:
-    """1 - SSE / SS around `reference_mean` (the training targets' mean), averaged over the targets
-    that vary."""
-    total = np.sum((y - reference_mean) ** 2, axis=0)
-    keep = total > 1e-12
-    if not keep.any():
+    """1 - SSE / SS around `reference_mean` (the training targets' mean), both summed over the
+    targets (the variance-weighted R²: a target that barely varies where it is tested cannot
+    dominate, as it would in a mean of per-target ratios)."""
+    total = float(np.sum((y - reference_mean) ** 2))
+    if total <= 1e-12:
         return float("nan")
-    return float(np.mean(1.0 - np.sum((y - predicted) ** 2, axis=0)[keep] / total[keep]))
+    return float(1.0 - np.sum((y - predicted) ** 2) / total)
 
 
 def _solves(gram: np.ndarray, y: np.ndarray, lambdas) -> list[np.ndarray]:
