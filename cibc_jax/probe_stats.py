@@ -47,9 +47,13 @@ def _solves(gram: np.ndarray, y: np.ndarray, lambdas) -> list[np.ndarray]:
 def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, tests: list[tuple[np.ndarray, np.ndarray]],
              lambdas=LAMBDAS, folds: int = 3) -> list[float]:
     """Out-of-sample R² of ridge regression from `x_train` to `y_train` on each (x, y) of `tests`;
-    features and targets standardised on the training set, the penalty chosen by `folds`-fold
+    features centred and targets standardised on the training set, the penalty chosen by `folds`-fold
     cross-validation inside it (in the dual form: the features may far outnumber the samples)."""
-    (x_train, *x_tests), _ = _standardise(x_train, *[x for x, _ in tests])
+    # Features centred, not scaled: a feature nearly constant where the fit is made (a ReLU unit off
+    # in its states) would otherwise be scaled up by 1 / its tiny std and blow up the predictions on
+    # held-out states where it is on. Targets standardised, so that each counts alike.
+    mean = x_train.mean(0)
+    x_train, x_tests = x_train - mean, [x - mean for x, _ in tests]
     (y_train, *y_tests), _ = _standardise(y_train, *[y for _, y in tests])
     x_train, x_tests = np.nan_to_num(x_train), [np.nan_to_num(x) for x in x_tests]
     y_train, y_tests = np.nan_to_num(y_train), [np.nan_to_num(y) for y in y_tests]
