@@ -264,7 +264,7 @@ def probe_run(run_path: str, frames: int | None = None, settings: ProbeSettings 
     per_seed = prober.measure(loop.policies(agent, jax.tree.map(jnp.asarray, agents), cfg.seeds),
                               untrained_policies(cfg, agent, env, cfg.seeds))
     at = int(schedule.frames(iteration))
-    record = {"run": os.path.abspath(run.path), "task": cfg.task, "agent": cfg.agent_name,
+    record = {"run": run.path, "task": cfg.task, "agent": cfg.agent_name,
               "cibc": None if cfg.cibc is None else {"style": cfg.cibc.style, "content": cfg.cibc.content},
               "frames": at, "iteration": int(iteration), **dataclasses.asdict(settings),
               "per_seed": per_seed, "summary": {k: summary(v) for k, v in per_seed.items()},
