@@ -262,6 +262,7 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     except stopping.StopNow as stop:
+        stopping.ignore_signals()
         print(f"stopped at once by {stop}; the newest checkpoint (if any) is kept: continue with "
               f"{python_command()} -m cibc_jax.train --resume {out}", file=sys.stderr)
         # Leave without interpreter teardown: a compile or chunk may still run in another thread,
@@ -270,6 +271,8 @@ def main(argv=None) -> int:
         sys.stderr.flush()
         os._exit(stopping.exit_code(stop.signum))
     if result.stopped:
+        if result.abandoned:   # leaving now: a further Ctrl-C must not interrupt the last line into a traceback
+            stopping.ignore_signals()
         if result.checkpoint:
             print(f"stopped by {result.stopped} at frame {result.frames}; checkpoint {result.checkpoint}; continue "
                   f"with: {python_command()} -m cibc_jax.train --resume {result.out}", file=sys.stderr)

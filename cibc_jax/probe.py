@@ -73,6 +73,19 @@ class ProbeSettings:
 
 # ------------------------------------------------------------------------------------ the programs
 
+RENDER_BLOCK = 32    # states per render call (the default probe's counts are multiples of it)
+FEATURE_CHUNK = 256  # observations per feature call
+
+
+def prober_for(cfg, agent, settings: "ProbeSettings") -> "Prober":
+    """The `Prober` of this run and settings, built once per process (programs.py): a training run's
+    probe, its resume and the command on the same run share its compiled programs."""
+    from cibc_jax import programs
+    env_kwargs = {**cfg.env_kwargs(training=False), "colors": ("default", settings.colors)}   # Prober's env
+    key = (agent, cfg.task, tuple(sorted(env_kwargs.items())), cfg.frame_stack, cfg.seed_loop, settings)
+    return programs.cached("prober", key, lambda: Prober(cfg, agent, settings))
+
+
 class Prober:
     """A run's probe, its programs built once (`measure` may be called at every evaluation): roll
     out the policies in default colours, render chosen states again in each setting, read features."""
@@ -153,9 +166,19 @@ class Prober:
         return out
 
     def _renders(self, stack: dict, rows) -> np.ndarray:
-        """uint8 (len(rows), M, H, W, 3k): the states of `stack` in each palette row."""
-        task = {n[len("task/"):]: v for n, v in stack.items() if n.startswith("task/")}
-        return np.stack([np.asarray(self._render(stack["qpos"], stack["qvel"], task, np.int32(row))) for row in rows])
+        """uint8 (len(rows), M, H, W, 3k): the states of `stack` in each palette row, rendered in blocks
+        of RENDER_BLOCK states (the last one padded), so that one program serves every count."""
+        m = len(stack["qpos"])
+        pad = -m % RENDER_BLOCK
+        padded = {n: np.concatenate([v, np.repeat(v[:1], pad, axis=0)]) if pad else v for n, v in stack.items()}
+        task = {n[len("task/"):]: v for n, v in padded.items() if n.startswith("task/")}
+
+        def one(row):
+            blocks = [np.asarray(self._render(padded["qpos"][i:i + RENDER_BLOCK], padded["qvel"][i:i + RENDER_BLOCK],
+                                              {n: v[i:i + RENDER_BLOCK] for n, v in task.items()}, np.int32(row)))
+                      for i in range(0, m + pad, RENDER_BLOCK)]
+            return np.concatenate(blocks)[:m]
+        return np.stack([one(row) for row in rows])
 
     def observations(self, state: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """uint8 observations (..., H, W, 3k): every state in default colours (N); the held-out states
@@ -168,11 +191,15 @@ class Prober:
         styled = self._renders({n: v[state["styled"]] for n, v in held.items()}, self.rows[1:])
         return default, shifted, styled
 
-    def features(self, policy, obs: np.ndarray, chunk: int = 256) -> np.ndarray:
-        """float (..., D) features of uint8 observations (..., H, W, C), in chunks."""
+    def features(self, policy, obs: np.ndarray, chunk: int = FEATURE_CHUNK) -> np.ndarray:
+        """float (..., D) features of uint8 observations (..., H, W, C), in chunks of `chunk` (the last
+        one padded: one program for every count)."""
         flat = obs.reshape((-1,) + obs.shape[-3:])
+        n, pad = len(flat), -len(flat) % chunk
+        if pad:
+            flat = np.concatenate([flat, np.zeros((pad,) + flat.shape[1:], flat.dtype)])
         parts = [np.asarray(self._features(policy, flat[i:i + chunk])) for i in range(0, len(flat), chunk)]
-        return np.concatenate(parts).reshape(obs.shape[:-3] + (-1,)).astype(np.float64)
+        return np.concatenate(parts)[:n].reshape(obs.shape[:-3] + (-1,)).astype(np.float64)
 
     def measure(self, policies, untrained=None) -> dict:
         """{"trained": [figures per seed], "untrained": [...] where `untrained` policies are given}."""
@@ -196,7 +223,9 @@ def untrained_policies(cfg, agent, env, seeds_count: int):
 
     from cibc_jax import loop, seeds
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 104729), seeds_count)
-    return loop.policies(agent, seeds.init_seeds(agent, keys, env.observation_shape, env.action_size), seeds_count)
+    # One program, not op by op (on a CPU, op by op compiles each op apart: ~25 s for the tiny agent).
+    init = jax.jit(lambda k: seeds.init_seeds(agent, k, env.observation_shape, env.action_size))
+    return loop.policies(agent, init(keys), seeds_count)
 
 
 class TrainingProbe:
@@ -223,7 +252,7 @@ class TrainingProbe:
         if iteration not in self.due or iteration in self.done:
             return []
         if self.prober is None:
-            self.prober = Prober(self.cfg, self.agent, self.settings)
+            self.prober = prober_for(self.cfg, self.agent, self.settings)
         started = time.perf_counter()
         measured = self.prober.measure(loop.policies(self.agent, carry.agents, self.cfg.seeds))["trained"]
         self.done.add(iteration)
@@ -260,7 +289,7 @@ def probe_run(run_path: str, frames: int | None = None, settings: ProbeSettings 
     env = envs.make(cfg.task, **cfg.env_kwargs(training=False))
     agents, iteration = restore_agents(run, cfg, agent, env, frames, say)
     started = time.perf_counter()
-    prober = Prober(cfg, agent, settings)
+    prober = prober_for(cfg, agent, settings)
     per_seed = prober.measure(loop.policies(agent, jax.tree.map(jnp.asarray, agents), cfg.seeds),
                               untrained_policies(cfg, agent, env, cfg.seeds))
     at = int(schedule.frames(iteration))

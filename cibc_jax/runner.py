@@ -217,7 +217,12 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
             f"(--replay-capacity {cfg.replay_capacity} would be memory for nothing)")
     say("building the agents, replay buffers and envs...")
     # The fresh carry: the room check's sample and the run's start (or a restore's template). Nothing is written.
-    fresh = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, _layout(cfg, schedule, env), used))
+    with stopping.StopRequests(message=None) as stop:   # a stop now is final at once (the CLI's line)
+        try:
+            fresh = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, _layout(cfg, schedule, env), used),
+                                       stop=stop)
+        except stopping.Abandoned:   # nothing written yet
+            return _abandoned(run, schedule, resume, stop)
     if overwrite and run.exists():
         # Every check first (a refusal leaves the old run as it was), then the old run goes.
         room = checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, replacing=True, carry=fresh)
@@ -287,6 +292,14 @@ def fresh_carry(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, use
     return init_program(cfg, agent, env, layout, used)()
 
 
+def _abandoned(run: rd.RunDir, schedule: Schedule, resume: bool, stop: stopping.StopRequests) -> TrainResult:
+    """A stop before the first chunk: the build or compile is left to its thread; the newest
+    checkpoint (a resumed run's) stays the place to go on from."""
+    newest = run.checkpoints()[-1] if resume and run.exists() and run.checkpoints() else (0, None)
+    return TrainResult(out=run.path, rows=[], stopped=stop.name, complete=False,
+                       frames=schedule.frames(newest[0]), checkpoint=newest[1], abandoned=True)
+
+
 def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
                              stop, events=None, fresh=None):
     """A run's whole life, as named steps: prepare or restore the carry, compile the chunk, run chunks
@@ -303,10 +316,8 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
         stop.message = None   # a stop now is final at once: the CLI's stop line is the only one
         carry, checkpoint = _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say, stop, fresh)
         carry, compiled, reset_stats = _compile(cfg, agent, used, env, layout, carry, say, stop)
-    except stopping.Abandoned:   # a stop during the build or the compile: nothing ran, nothing to save
-        newest = run.checkpoints()[-1] if resume and run.checkpoints() else (0, None)
-        return TrainResult(out=run.path, rows=[], stopped=stop.name, complete=False,
-                           frames=schedule.frames(newest[0]), checkpoint=newest[1], abandoned=True)
+    except stopping.Abandoned:   # a stop during the restore or the compile: nothing ran, nothing to save
+        return _abandoned(run, schedule, resume, stop)
     finally:
         stop.message = stopping.StopRequests.MESSAGE
     host = _Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress, stop_after_iterations,

@@ -72,6 +72,16 @@ def wait(tree, poll_seconds: float = 0.05, on_poll=None):
     return tree
 
 
+def ignore_signals():
+    """For a process about to leave by `os._exit`: further SIGINT/SIGTERM are dropped, so an impatient
+    second Ctrl-C cannot turn the last line into a KeyboardInterrupt traceback and XLA's teardown abort."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            signal.signal(sig, signal.SIG_IGN)
+        except ValueError:  # not the main thread
+            pass
+
+
 def exit_code(signum: int | None) -> int:
     """The shell convention: 128 + signal number (130 for SIGINT, 143 for SIGTERM)."""
     return 128 + int(signum) if signum else 0

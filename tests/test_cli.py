@@ -176,16 +176,19 @@ def test_a_directory_without_a_checkpoint_does_not_block_a_retry(tmp_path):
 
 @pytest.mark.slow
 def test_signals_are_acknowledged_at_once_and_a_second_stops_now(tmp_path):
+    """While chunks run, a first Ctrl-C is answered at once (stop after this chunk) and a second
+    stops now: one line with the resume command, exit 130, no traceback. (A signal before the first
+    chunk stops at once by itself: test_stopping.)"""
     out = tmp_path / "signals"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([HERE, os.path.dirname(HERE)]), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "cibc_jax.train", *TINY_FLAGS, "--out", str(out), "--no-progress"],
-                            stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-m", "cibc_jax.train", *TINY_FLAGS, "--out", str(out), "--no-progress",
+                             "--no-tensorboard"], stderr=subprocess.PIPE, text=True, env=env)
     lines = []
-    for line in proc.stderr:  # wait until it is busy building (a long blocking phase)
+    for line in proc.stderr:  # wait until the chunks run
         lines.append(line)
-        if "building" in line:
+        if line.startswith("compiled in"):
             break
-    time.sleep(2)
+    time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
     sent = time.monotonic()
     for line in proc.stderr:
@@ -193,12 +196,13 @@ def test_signals_are_acknowledged_at_once_and_a_second_stops_now(tmp_path):
         if "SIGINT" in line:
             break
     assert time.monotonic() - sent < 3, lines
+    assert "stopping after this chunk" in lines[-1], lines
     proc.send_signal(signal.SIGINT)
     _, rest = proc.communicate(timeout=60)
     lines += rest.splitlines()
-    assert proc.returncode == 130, lines
     text = "".join(lines)
-    assert "stopped at once" in text and f"--resume {out}" in text
+    assert proc.returncode == 130, lines
+    assert "stopped at once" in text and f"--resume {out}" in text, lines
     assert "final eval return" not in text and "Traceback" not in text
-    # What it left behind (a config.json, no checkpoint) does not block the same command again.
-    runner.prepare(TINY, str(out), runner.make_agent(TINY), resume=False, devices="all")
+    # What it left behind does not block the same command again.
+    runner.prepare(TINY, str(out), runner.make_agent(TINY), resume=True, devices="all")

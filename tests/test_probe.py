@@ -137,8 +137,9 @@ def test_renders_of_a_state_change_only_its_pixels_and_the_mean_colour_is_style(
     key = jax.random.PRNGKey(3)
     first = env.reset(key)
     qpos, qvel = (np.tile(np.asarray(x)[None, None], (1, 3, 1)) for x in (first.data.qpos, first.data.qvel))
-    task = {n: np.tile(np.asarray(v)[None, None], (1, 3) + (1,) * np.ndim(v)) for n, v in first.info["task"].items()}
-    again = np.asarray(prober._render(qpos, qvel, task, np.int32(prober.rows[0])))[0]
+    task = {f"task/{n}": np.tile(np.asarray(v)[None, None], (1, 3) + (1,) * np.ndim(v))
+            for n, v in first.info["task"].items()}
+    again = prober._renders({"qpos": qpos, "qvel": qvel, **task}, prober.rows[:1])[0, 0]
     np.testing.assert_array_equal(again, np.asarray(first.obs))
     figures = prober.measure(policies)["trained"]
     assert len(figures) == 2 and all(f["style_sensitivity"] > 1.0 for f in figures), figures

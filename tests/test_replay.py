@@ -174,3 +174,25 @@ def test_n_step_windows_match_brute_force(n, terminate_at):
     assert checked > 5 and mask.sum() < one_step.sum()  # windows that cross a time limit are excluded
     env, slot = replay.sample_indices(buf, jax.random.PRNGKey(0), 500, n)
     assert mask[np.asarray(env), np.asarray(slot)].all()
+
+
+def test_a_buffer_of_exactly_what_a_run_stores_samples_as_a_larger_one_does():
+    """TrainConfig.replay_size caps the buffers at the transitions a run inserts: with no slot ever
+    overwritten, the same key draws the same batches (n-step windows, episode starts) as from a
+    buffer eight times larger, so the cap changes memory and nothing the agent sees. (Episodes of a
+    fixed length, as DMC's: the episode-start slots are sized by it.)"""
+    steps, n_envs = 12, 2
+    exact, _ = simulate(n_envs, n_envs * steps, steps, episode_len=5)
+    larger, _ = simulate(n_envs, 8 * n_envs * steps, steps, episode_len=5)
+    assert exact.capacity_per_env == steps and larger.capacity_per_env == 8 * steps
+    for n_step in (1, 3):
+        for seed in range(3):
+            key = jax.random.key(seed)
+            got = replay.sample(exact, key, 64, n_step=n_step)
+            np.testing.assert_equal(jax.tree.map(np.asarray, got),
+                                    jax.tree.map(np.asarray, replay.sample(larger, key, 64, n_step=n_step)))
+    # One slot too few and the oldest transitions are overwritten: the draws differ.
+    wrapped, _ = simulate(n_envs, n_envs * (steps - 1), steps, episode_len=5)
+    a, b = replay.sample(wrapped, jax.random.key(0), 64), replay.sample(larger, jax.random.key(0), 64)
+    assert not np.array_equal(np.asarray(a["obs"]), np.asarray(b["obs"]))
+

@@ -57,6 +57,20 @@ def test_the_projection_comes_from_the_first_iteration_of_updates(full_run):
     assert "over the first 1 iteration(s) with updates" in notes[projected[0]]
 
 
+def _pinned_mismatches(row: dict, pinned: dict) -> list[str]:
+    if row.keys() != pinned.keys():
+        return [f"keys {sorted(row.keys() ^ pinned.keys())}"]
+    wrong = []
+    for name, value in pinned.items():
+        if isinstance(value, list):
+            got, want = np.asarray(row[name], float), np.asarray(value, float)
+            if not np.allclose(got, want, rtol=2e-3, atol=1e-6, equal_nan=True):
+                wrong.append(f"{name}: {got.tolist()} against {want.tolist()}")
+        elif row[name] != value:
+            wrong.append(f"{name}: {row[name]} against {value}")
+    return wrong
+
+
 def test_default_agent_metrics_are_pinned(full_run):
     """CIBC on SAC, the default, reproduces the recorded metrics of this tiny run (the first
     train row: 33 updates, 3 transfer steps). tests/golden/README.md says when to rewrite them."""
@@ -64,29 +78,31 @@ def test_default_agent_metrics_are_pinned(full_run):
     if not os.path.exists(path):
         pytest.skip(f"no pinned metrics for jax {jax.__version__}")
     with open(path) as f:
-        pinned = json.load(f)["rows"][0]
+        golden = json.load(f)
     row = without_timings(full_run[1].rows)[0]
-    assert row.keys() == pinned.keys()
-    for name, value in pinned.items():
-        if isinstance(value, list):
-            # XLA:CPU's code differs by instruction set: on an AVX-512 AMD EPYC the row differs from the
-            # pinned one by up to 7.3e-4 (q_mean), relative; an agent change moves it by percents.
-            np.testing.assert_allclose(np.asarray(row[name], float), np.asarray(value, float), rtol=2e-3, atol=1e-6,
-                                       err_msg=name)
-        else:
-            assert row[name] == value, name
+    # XLA:CPU's code differs by instruction set, and 33 updates amplify its rounding: one row per kind
+    # of machine on record (README), each matched within 2e-3 relative; an agent change moves every
+    # metric by percents, away from all of them.
+    variants = [golden["rows"][0]] + [v["row"] for v in golden.get("machines", [])]
+    mismatches = [_pinned_mismatches(row, pinned) for pinned in variants]
+    assert any(not m for m in mismatches), "\n".join(
+        f"against pinned row {i}: " + "; ".join(m) for i, m in enumerate(mismatches))
 
 
-def test_a_buffer_capped_at_what_the_run_stores_learns_exactly_as_the_full_one(full_run, tmp_path, monkeypatch):
-    """TINY stores 256 transitions per seed of its --replay-capacity 2000: its buffers hold 256 (one note
-    line says so), and its first train row is exactly that of the run with the full 2000."""
+def test_pinned_rows_tell_an_agent_change_from_rounding():
+    """The comparison itself: a row within 2e-3 of one pinned variant passes, a 1% change fails."""
+    pinned = {"kind": "train", "updates": 33, "critic_loss": [16.6, 11.5], "train_return": [None, None]}
+    assert not _pinned_mismatches(dict(pinned, critic_loss=[16.6 * 1.001, 11.5]), pinned)
+    assert _pinned_mismatches(dict(pinned, critic_loss=[16.6 * 1.01, 11.5]), pinned)
+    assert _pinned_mismatches(dict(pinned, updates=34), pinned)
+    assert _pinned_mismatches(dict(pinned, extra=1.0), pinned)
+
+
+def test_the_buffers_hold_what_the_run_stores_and_say_so(full_run):
+    """TINY stores 256 transitions per seed of its --replay-capacity 2000: its buffers hold 256 and one
+    note line says so (that the cap samples what the full buffer would: test_replay)."""
     assert TINY.replay_size == 256 and TINY.replay_capacity == 2000
     assert any(m.startswith("note: the replay buffers hold 256 transitions per seed") for m in SAID)
-    monkeypatch.setattr(type(TINY), "replay_size", property(lambda cfg: cfg.replay_capacity))
-    uncapped = runner.train(TINY, str(tmp_path / "full"), progress=False, stop_after_iterations=64,
-                            say=lambda _: None, tensorboard=False)
-    first = lambda rows: [r for r in without_timings(rows) if r["kind"] == "train"][0]  # noqa: E731
-    assert first(uncapped.rows) == first(full_run[1].rows)
 
 
 def test_the_checkpoint_estimate_is_within_20_percent_of_the_disk(full_run):

@@ -57,9 +57,11 @@ def test_the_bar_shows_the_last_evaluation_with_its_frame():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
-def test_a_signal_during_the_compile_stops_within_5_seconds_in_one_line(sig, tmp_path):
-    """The compile is left to its thread: the run stops at once, says one stop line, exit 128 + N."""
+@pytest.mark.parametrize("sig,phase", [("SIGTERM", "compiling the training program"),
+                                       ("SIGINT", "building the agents")])
+def test_a_signal_before_the_first_chunk_stops_within_5_seconds_in_one_line(sig, phase, tmp_path):
+    """The build or the compile is left to its thread: the run stops at once, says one stop line,
+    exit 128 + N; a second signal right after that line changes nothing (no traceback, same code)."""
     import os
     import signal
     import subprocess
@@ -74,14 +76,19 @@ def test_a_signal_during_the_compile_stops_within_5_seconds_in_one_line(sig, tmp
     lines = []
     for line in proc.stderr:
         lines.append(line)
-        if line.startswith("compiling the training program"):
+        if line.startswith(phase):
             break
-    time.sleep(1.0)   # well inside the compile (tens of seconds on a CPU)
+    time.sleep(1.0)   # well inside the build or the compile (seconds to tens of seconds on a CPU)
     sent = time.perf_counter()
     proc.send_signal(getattr(signal, sig))
-    rest = proc.stderr.read()
-    code = proc.wait(timeout=60)
+    first = proc.stderr.readline()
     assert time.perf_counter() - sent < 5.0
+    try:
+        proc.send_signal(getattr(signal, sig))   # the impatient second press
+    except ProcessLookupError:   # already gone
+        pass
+    rest = first + proc.stderr.read()
+    code = proc.wait(timeout=60)
     assert code == 128 + getattr(signal, sig), rest
     stops = [line for line in rest.splitlines() if line.strip()]
     assert len(stops) == 1 and stops[0].startswith(f"stopped by {sig} before the first chunk"), rest
