@@ -2,9 +2,7 @@
 import dataclasses
 import os
 import signal
-import subprocess
 import sys
-import time
 
 import pytest
 
@@ -174,35 +172,29 @@ def test_a_directory_without_a_checkpoint_does_not_block_a_retry(tmp_path):
     runner.prepare(TINY, r.path, runner.make_agent(TINY), resume=False, devices="all")
 
 
-@pytest.mark.slow
-def test_signals_are_acknowledged_at_once_and_a_second_stops_now(tmp_path):
-    """While chunks run, a first Ctrl-C is answered at once (stop after this chunk) and a second
-    stops now: one line with the resume command, exit 130, no traceback. (A signal before the first
-    chunk stops at once by itself: test_stopping.)"""
-    out = tmp_path / "signals"
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([HERE, os.path.dirname(HERE)]), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "cibc_jax.train", *TINY_FLAGS, "--out", str(out), "--no-progress",
-                             "--no-tensorboard"], stderr=subprocess.PIPE, text=True, env=env)
-    lines = []
-    for line in proc.stderr:  # wait until the chunks run
-        lines.append(line)
-        if line.startswith("compiled in"):
-            break
-    time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
-    sent = time.monotonic()
-    for line in proc.stderr:
-        lines.append(line)
-        if "SIGINT" in line:
-            break
-    assert time.monotonic() - sent < 3, lines
-    assert "stopping after this chunk" in lines[-1], lines
-    proc.send_signal(signal.SIGINT)
-    _, rest = proc.communicate(timeout=60)
-    lines += rest.splitlines()
-    text = "".join(lines)
-    assert proc.returncode == 130, lines
-    assert "stopped at once" in text and f"--resume {out}" in text, lines
-    assert "final eval return" not in text and "Traceback" not in text
-    # What it left behind does not block the same command again.
-    runner.prepare(TINY, str(out), runner.make_agent(TINY), resume=True, devices="all")
+def test_a_second_signal_is_one_line_exit_130_and_no_later_signal_interrupts_it(tmp_path, monkeypatch, capsys):
+    """A second Ctrl-C while chunks run (runner.train raises StopNow: test_runner) ends the CLI with one
+    line naming the resume command and exit 130, leaving by os._exit with further signals ignored (a
+    compile or chunk may still run in another thread). Signals before the first chunk: test_stopping."""
+    from cibc_jax import stopping
+
+    def stopped_now(cfg, out, **kwargs):
+        raise stopping.StopNow(signal.SIGINT)
+    left = []
+
+    def leave(code):
+        left.append((code, signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)))
+        raise SystemExit(code)
+    monkeypatch.setattr(runner, "train", stopped_now)
+    monkeypatch.setattr(cli.os, "_exit", leave)
+    out = str(tmp_path / "signals")
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(SystemExit):
+            cli.main([*TINY_FLAGS, "--out", out, "--no-progress"])
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    assert left == [(130, signal.SIG_IGN, signal.SIG_IGN)]
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("stopped at once by SIGINT") and f"--resume {out}" in lines[0]

@@ -105,6 +105,29 @@ def test_the_buffers_hold_what_the_run_stores_and_say_so(full_run):
     assert any(m.startswith("note: the replay buffers hold 256 transitions per seed") for m in SAID)
 
 
+def test_while_chunks_run_a_first_signal_is_acknowledged_and_a_second_stops_now(full_run, tmp_path, monkeypatch,
+                                                                                capsys):
+    """The tiny run again (its programs kept from the run above: no compile), both signals sent during
+    the first chunk's wait: the first is one line at once (stop after this chunk), the second raises
+    StopNow out of the wait; what is left resumes. (The CLI's line and exit code: test_cli.)"""
+    import signal
+    wait, sent = runner.stopping.wait, []
+
+    def signalled_wait(tree, *args, **kwargs):
+        if not sent:
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGINT)   # handled before the next line runs
+            os.kill(os.getpid(), signal.SIGINT)
+        return wait(tree, *args, **kwargs)
+    monkeypatch.setattr(runner.stopping, "wait", signalled_wait)
+    out = str(tmp_path / "run")
+    with pytest.raises(runner.stopping.StopNow):
+        runner.train(TINY, out, progress=False, say=lambda _: None, tensorboard=False)
+    assert sent and "SIGINT: stopping after this chunk" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the handlers are given back
+    runner.prepare(TINY, out, runner.make_agent(TINY), resume=True, devices="all")
+
+
 def test_the_checkpoint_estimate_is_within_20_percent_of_the_disk(full_run):
     """The line a run says before it writes anything estimates each checkpoint within 20% of what the
     run's last checkpoint (its fullest replay buffers) takes on disk."""
