@@ -213,6 +213,18 @@ def resume_advice(out: str, err) -> str:
             f"{python_command()} -m cibc_jax.train --resume {out}")
 
 
+def _leave_now(line: str, code: int) -> None:
+    """Say the stop's one line and exit with `code` without interpreter teardown: a compile or chunk
+    may still run in another thread, and tearing XLA down under it aborts the process. Further
+    signals are ignored first, so an impatient Ctrl-C cannot turn the line into a traceback."""
+    from cibc_jax import stopping
+    stopping.ignore_signals()
+    print(line, file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def main(argv=None) -> int:
     from cibc_jax import diskfull, extend, runner, stopping, xla_flags
 
@@ -262,29 +274,20 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     except stopping.StopNow as stop:
-        stopping.ignore_signals()
-        print(f"stopped at once by {stop}; the newest checkpoint (if any) is kept: continue with "
-              f"{python_command()} -m cibc_jax.train --resume {out}", file=sys.stderr)
-        # Leave without interpreter teardown: a compile or chunk may still run in another thread,
-        # and tearing XLA down under it aborts the process.
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(stopping.exit_code(stop.signum))
+        _leave_now(f"stopped at once by {stop}; the newest checkpoint (if any) is kept: continue with "
+                   f"{python_command()} -m cibc_jax.train --resume {out}", stopping.exit_code(stop.signum))
     if result.stopped:
-        if result.abandoned:   # leaving now: a further Ctrl-C must not interrupt the last line into a traceback
-            stopping.ignore_signals()
         if result.checkpoint:
-            print(f"stopped by {result.stopped} at frame {result.frames}; checkpoint {result.checkpoint}; continue "
-                  f"with: {python_command()} -m cibc_jax.train --resume {result.out}", file=sys.stderr)
+            line = (f"stopped by {result.stopped} at frame {result.frames}; checkpoint {result.checkpoint}; continue "
+                    f"with: {python_command()} -m cibc_jax.train --resume {result.out}")
         else:
-            print(f"stopped by {result.stopped} before the first chunk; nothing to resume: run the same command "
-                  f"again to start (the directory {result.out} holds no checkpoint)", file=sys.stderr)
+            line = (f"stopped by {result.stopped} before the first chunk; nothing to resume: run the same command "
+                    f"again to start (the directory {result.out} holds no checkpoint)")
         import signal
         code = stopping.exit_code(int(getattr(signal, result.stopped)))
-        if result.abandoned:   # the build or compile still runs in its thread: leave without XLA's teardown
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(code)
+        if result.abandoned:   # the build or compile still runs in its thread
+            _leave_now(line, code)
+        print(line, file=sys.stderr)
         return code
     evals = [r for r in result.rows if r["kind"] == "eval"]
     if result.complete and evals:

@@ -216,40 +216,43 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
         say(f"note: the replay buffers hold {cfg.replay_size} transitions per seed, all this run stores "
             f"(--replay-capacity {cfg.replay_capacity} would be memory for nothing)")
     say("building the agents, replay buffers and envs...")
-    # The fresh carry: the room check's sample and the run's start (or a restore's template). Nothing is written.
-    with stopping.StopRequests(message=None) as stop:   # a stop now is final at once (the CLI's line)
+    # From here on signals are answered (stopping.py): before the first chunk a stop is final at once
+    # (the CLI's one line), so no Ctrl-C lands between the build, the checks and the run as a traceback.
+    with stopping.StopRequests(message=None) as stop:
+        # The fresh carry: the room check's sample and the run's start (or a restore's template). Nothing is written.
         try:
             fresh = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, _layout(cfg, schedule, env), used),
                                        stop=stop)
-        except stopping.Abandoned:   # nothing written yet
+        except stopping.Abandoned:
             return _abandoned(run, schedule, resume, stop)
-    if overwrite and run.exists():
-        # Every check first (a refusal leaves the old run as it was), then the old run goes.
-        room = checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, replacing=True, carry=fresh)
-        run.lock()  # no other process may be using what is about to go
-        run.unlock()
-        shutil.rmtree(run.path)
-        run.create()
-        say(room)
-    else:
-        created = not os.path.isdir(run.path)
-        run.create()   # a directory that cannot be made says so first; the room is measured where it is
+        if overwrite and run.exists():
+            # Every check first (a refusal leaves the old run as it was), then the old run goes.
+            room = checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, replacing=True,
+                                   carry=fresh)
+            run.lock()  # no other process may be using what is about to go
+            run.unlock()
+            shutil.rmtree(run.path)
+            run.create()
+            say(room)
+        else:
+            created = not os.path.isdir(run.path)
+            run.create()   # a directory that cannot be made says so first; the room is measured where it is
+            try:
+                say(checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, carry=fresh))
+            except ConfigError:
+                if created:
+                    shutil.rmtree(run.path, ignore_errors=True)   # refused: nothing of this run stays
+                raise
+        run.lock()
         try:
-            say(checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, carry=fresh))
-        except ConfigError:
-            if created:
-                shutil.rmtree(run.path, ignore_errors=True)   # refused: nothing of this run stays
-            raise
-    run.lock()
-    try:
-        return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
-                             tensorboard, fresh)
-    finally:
-        run.unlock()
+            return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
+                                 tensorboard, stop, fresh)
+        finally:
+            run.unlock()
 
 
 def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say, tensorboard,
-                  fresh=None):
+                  stop, fresh=None):
     events = None
     if tensorboard and tb.available():
         with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb")):
@@ -257,9 +260,8 @@ def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_a
     elif tensorboard:
         say("note: tensorboardX is not installed: no TensorBoard events (metrics.jsonl has every row)")
     try:
-        with stopping.StopRequests() as stop:
-            return _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress,
-                                            stop_after_iterations, say, stop, events, fresh)
+        return _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress,
+                                        stop_after_iterations, say, stop, events, fresh)
     finally:
         if events is not None:
             events.close()
@@ -295,9 +297,10 @@ def fresh_carry(cfg: TrainConfig, agent, env: envs.Env, layout: loop.Layout, use
 def _abandoned(run: rd.RunDir, schedule: Schedule, resume: bool, stop: stopping.StopRequests) -> TrainResult:
     """A stop before the first chunk: the build or compile is left to its thread; the newest
     checkpoint (a resumed run's) stays the place to go on from."""
-    newest = run.checkpoints()[-1] if resume and run.exists() and run.checkpoints() else (0, None)
+    found = run.checkpoints() if resume and run.exists() else []
+    iteration, checkpoint = found[-1] if found else (0, None)
     return TrainResult(out=run.path, rows=[], stopped=stop.name, complete=False,
-                       frames=schedule.frames(newest[0]), checkpoint=newest[1], abandoned=True)
+                       frames=schedule.frames(iteration), checkpoint=checkpoint, abandoned=True)
 
 
 def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
