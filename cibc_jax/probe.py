@@ -77,12 +77,17 @@ RENDER_BLOCK = 32    # states per render call (the default probe's counts are mu
 FEATURE_CHUNK = 256  # observations per feature call
 
 
+def probe_env_kwargs(cfg, settings: "ProbeSettings") -> dict:
+    """The probe's env: the run's evaluation env, in default colours and the settings' colour set."""
+    return {**cfg.env_kwargs(training=False), "colors": ("default", settings.colors)}
+
+
 def prober_for(cfg, agent, settings: "ProbeSettings") -> "Prober":
     """The `Prober` of this run and settings, built once per process (programs.py): a training run's
     probe, its resume and the command on the same run share its compiled programs."""
     from cibc_jax import programs
-    env_kwargs = {**cfg.env_kwargs(training=False), "colors": ("default", settings.colors)}   # Prober's env
-    key = (agent, cfg.task, tuple(sorted(env_kwargs.items())), cfg.frame_stack, cfg.seed_loop, settings)
+    key = (agent, cfg.task, tuple(sorted(probe_env_kwargs(cfg, settings).items())), cfg.frame_stack, cfg.seed_loop,
+           settings)
     return programs.cached("prober", key, lambda: Prober(cfg, agent, settings))
 
 
@@ -97,7 +102,7 @@ class Prober:
         from cibc_jax import envs, seeds
 
         self.cfg, self.agent, self.settings = cfg, agent, settings
-        env = envs.make(cfg.task, **{**cfg.env_kwargs(training=False), "colors": ("default", settings.colors)})
+        env = envs.make(cfg.task, **probe_env_kwargs(cfg, settings))
         start, count = env.color_ranges[settings.colors]
         rng = np.random.default_rng(settings.seed)
         self.rows = [int(env.color_ranges["default"][0])] + sorted(
