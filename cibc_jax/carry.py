@@ -70,6 +70,7 @@ class Layout:
     batch_size: int
     seed_loop: str
     eval_colors: tuple = ()   # DMC-GB colour sets evaluated beside the default colours (M of them)
+    train_colors: str = "none"   # the DMC-GB set the training envs draw each episode's colours from
 
     @property
     def cohort_envs(self) -> int:
@@ -186,15 +187,16 @@ def fresh_carry(agent, env: envs.Env, layout: Layout, replay_capacity: int, seed
 
 
 def color_sets(layout: Layout, env: envs.Env):
-    """Each env's colour rows (start, count), seed-major as the env axis: the training envs and each
-    cohort's first E envs draw the default colours, its next E each colour shift's settings in turn
-    (None without colour shifts: the env has no palette)."""
-    if not layout.eval_colors:
+    """Each env's colour rows (start, count), seed-major as the env axis: the training envs draw the
+    default colours (or each episode a setting of `train_colors`), each cohort's first E envs the
+    default colours, its next E each colour shift's settings in turn (None without a palette)."""
+    if not layout.eval_colors and layout.train_colors == "none":
         return None
     ranges = env.color_ranges
     cohort = [ranges["default"]] * layout.eval_episodes + [ranges[c] for c in layout.eval_colors
                                                              for _ in range(layout.eval_episodes)]
-    per_seed = [ranges["default"]] * layout.num_envs + cohort * layout.cohorts
+    train = ranges["default"] if layout.train_colors == "none" else ranges[layout.train_colors]
+    per_seed = [train] * layout.num_envs + cohort * layout.cohorts
     return jnp.asarray(per_seed * layout.seeds, jnp.int32)
 
 

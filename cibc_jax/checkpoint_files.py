@@ -1,25 +1,29 @@
-"""A checkpoint's files: their sizes and CRC-32 sums, the check against them, and what an
-interrupted save leaves behind.
+"""A checkpoint's files: their sizes and CRC-32 sums, the check against them, what an interrupted
+save leaves behind, and the free name a damaged checkpoint is kept under.
 
-A save writes `iter_N.tmp` (orbax's arrays, then meta.json with every file's size and CRC-32);
-where `iter_N` already exists (the same iteration again: a stop, then the run's end) it renames
-`iter_N` to `iter_N.old`, then `iter_N.tmp` to `iter_N`, then removes `iter_N.old`. A kill can
-fall between any two of these steps. `recover_interrupted` resolves each iteration's folders to the
+A save writes `iter_N.tmp` (orbax's arrays, then meta.json with every file's size and CRC-32,
+all synced); where `iter_N` already exists (the same iteration again: a stop, then the run's
+end) it renames `iter_N` to `iter_N.old`, then `iter_N.tmp` to `iter_N`, then removes
+`iter_N.old`, syncing the directory after each step (`durable`). A kill or a power cut can fall
+between any two of these steps. `recover_interrupted` resolves each iteration's folders to the
 newest whole copy: a `.tmp` whose meta.json and file sums verify (its write had finished), else
-`iter_N`, else `.old` (the previous save of that iteration). Only folders that no resume could
-use are removed: a `.tmp` that does not verify, orbax's own temporaries, and copies that a newer
-whole copy of the same iteration replaces.
+`iter_N` if it verifies, else `.old` if it does (an `iter_N` that does not is kept as
+`*.unreadable` beside it), else whichever is there. Only folders that no resume could use are
+removed: a `.tmp` that does not verify, orbax's own temporaries, and copies that a newer whole
+copy of the same iteration replaces.
 """
 from __future__ import annotations
 
 import json
 import os
 import re
-import shutil
 import zlib
+
+from cibc_jax import durable
 
 PREFIX = "iter_"
 META = "meta.json"
+UNREADABLE = ".unreadable"
 _FOLDER = re.compile(rf"^{PREFIX}(\d+)(\.tmp|\.old|\.tmp\.orbax-checkpoint-tmp.*|\.orbax-checkpoint-tmp.*)?$")
 
 
@@ -104,7 +108,33 @@ def leftovers(directory: str) -> dict[int, dict[str, str]]:
     return {it: kinds for it, kinds in found.items() if set(kinds) != {"final"}}
 
 
-def recover_interrupted(directory: str) -> list[str]:
+def free_name(path: str, suffix: str = UNREADABLE) -> str:
+    """`path + suffix`, or `path + suffix + ".2"`, ".3", ...: the first that does not exist."""
+    candidate, n = path + suffix, 1
+    while os.path.lexists(candidate):
+        n += 1
+        candidate = f"{path}{suffix}.{n}"
+    return candidate
+
+
+def quarantine(path: str, durably: bool = True) -> str:
+    """Keep a damaged checkpoint aside under a free `*.unreadable` name; returns that name."""
+    kept = free_name(path)
+    durable.replace(path, kept, durably)
+    return kept
+
+
+def unreadable(directory: str) -> list[tuple[int, str]]:
+    """(iteration, path) of the checkpoints kept aside as unreadable, oldest first."""
+    pattern = re.compile(rf"^{PREFIX}(\d+){re.escape(UNREADABLE)}(\.\d+)?$")
+    if not os.path.isdir(directory):
+        return []
+    found = [(int(m.group(1)), os.path.join(directory, name)) for name in os.listdir(directory)
+             if (m := pattern.match(name))]
+    return sorted(found)
+
+
+def recover_interrupted(directory: str, durably: bool = True) -> list[str]:
     """Resolve what interrupted saves left in `directory` (see the module docstring); returns one
     line per iteration that had leftovers, saying what was kept and what was removed."""
     lines = []
@@ -113,28 +143,36 @@ def recover_interrupted(directory: str) -> list[str]:
         removed = [os.path.basename(p) for k, p in kinds.items() if k.startswith("orbax:")]
         for k, p in kinds.items():
             if k.startswith("orbax:"):
-                shutil.rmtree(p, ignore_errors=True)
+                durable.remove_tree(p, durably)
         tmp, old, has_final = kinds.get("tmp"), kinds.get("old"), "final" in kinds
+        why_old = "replaced by a newer whole copy"
         if tmp and verifies(tmp):
+            durable.fsync_tree(tmp, durably)   # a kill may have cut the save's own syncs short
             if has_final:
-                shutil.rmtree(final)
+                durable.remove_tree(final, durably)
                 removed.append(f"{os.path.basename(final)} (an older save of it)")
-            os.replace(tmp, final)
+            durable.replace(tmp, final, durably)
             kept = f"its finished save (.tmp verified) as {os.path.basename(final)}"
-        elif has_final:
+        elif has_final and (not old or verifies(final)):
             kept = os.path.basename(final)
-        elif old:
-            os.replace(old, final)
+        elif old and (not has_final or verifies(old)):
+            if has_final:   # damaged (e.g. its meta.json came back empty after a power cut): kept aside
+                aside = quarantine(final, durably)
+                removed.append(f"{os.path.basename(final)} (does not verify; kept as {os.path.basename(aside)})")
+            durable.replace(old, final, durably)
             old = None
             kept = f"its previous save (.old) as {os.path.basename(final)}"
+        elif has_final:   # neither verifies: the published one stays for the restore to judge
+            kept = f"{os.path.basename(final)} (it does not verify)"
+            why_old = "does not verify: partly removed"
         else:
             kept = None
         if tmp and os.path.exists(tmp):
-            shutil.rmtree(tmp, ignore_errors=True)
+            durable.remove_tree(tmp, durably)
             removed.append(f"{os.path.basename(tmp)} (unfinished)")
         if old and os.path.exists(old):
-            shutil.rmtree(old, ignore_errors=True)
-            removed.append(f"{os.path.basename(old)} (replaced by a newer whole copy)")
+            durable.remove_tree(old, durably)
+            removed.append(f"{os.path.basename(old)} ({why_old})")
         said = f"kept {kept}" if kept else "no whole copy"
         lines.append(f"iteration {it}: {said}" + (f"; removed {', '.join(removed)}" if removed else ""))
     return lines

@@ -3,15 +3,17 @@
     DIR/iter_NNNNNNNNN/   orbax's files of the carry's arrays, by name, and meta.json: the config,
                           the iteration, the zero-size leaves, and every file's size and CRC-32
 
-A checkpoint exists whole or not at all (written under `.tmp`, then renamed); where a kill falls
-between the renames of a same-iteration save, the next start keeps the newest whole copy
-(`checkpoint_files.recover_interrupted`). On restore each
+A checkpoint exists whole or not at all (written under `.tmp`, synced, then renamed, the directory
+synced after each rename and removal: `durable`); where a kill or a power cut falls between the
+steps of a save, the next start keeps the newest whole copy (`checkpoint_files.recover_interrupted`).
+On restore each
 file's size and CRC-32 are checked against meta.json before orbax reads anything, so a
 truncated, deleted or overwritten file is named exactly and no read is left pending (a failed
 orbax read leaves TensorStore callbacks that print tracebacks into a closed event loop later).
 What orbax still finds (damaged metadata; older checkpoints without sums) is cut to one line.
 Either way the restore falls back to the checkpoint before it with one warning, and the
-unreadable one is kept, renamed `*.unreadable`.
+unreadable one is kept, renamed `*.unreadable` (`*.unreadable.2`, ... where that name is taken);
+a later save prunes it once it is older than every checkpoint kept.
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cibc_jax import checkpoint_files, orbax_reports
+from cibc_jax import checkpoint_files, durable, orbax_reports
 from cibc_jax.config import TrainConfig, differences
 
 PREFIX = checkpoint_files.PREFIX
@@ -134,19 +136,24 @@ def listing(directory: str) -> list[tuple[int, str]]:
 
 # ---------------------------------------------------------------------------------------- save
 
-def recover_interrupted(directory: str) -> list[str]:
+def recover_interrupted(directory: str, durably: bool = True) -> list[str]:
     """What interrupted saves left, resolved to the newest whole copy of each iteration (one line per
     iteration; `checkpoint_files.recover_interrupted`)."""
-    return checkpoint_files.recover_interrupted(directory)
+    return checkpoint_files.recover_interrupted(directory, durably)
 
 
-def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int) -> str:
-    """Write `tree` (by name) as the checkpoint of `iteration`, atomically; keep the newest `keep`.
+def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int, durably: bool = True,
+         root: str | None = None) -> str:
+    """Write `tree` (by name) as the checkpoint of `iteration`, atomically and durably; keep the newest
+    `keep` (and the `*.unreadable` ones no older than the oldest kept).
 
-    A save that fails leaves no partial folder behind; a full disk or an unwritable place is a
-    `diskfull.WriteError` (one line: what, where, how much room), and orbax's own reports of it
-    (tracebacks of its threads, asyncio's) are dropped (`orbax_reports`); any other error, and
-    Ctrl-C, propagate unchanged."""
+    Every file and folder of the checkpoint is synced before it is published by a rename, and the
+    directory after each rename and removal, so a power cut keeps the newest published copy
+    (`durable`; `durably=False` skips the syncs, for their benchmark). A save that fails leaves no
+    partial folder behind; a full disk or an unwritable place is a `diskfull.WriteError` (one line:
+    what, where, how much room), and orbax's own reports of it (tracebacks of its threads,
+    asyncio's) are dropped (`orbax_reports`); any other error, and Ctrl-C, propagate unchanged. `root`:
+    the run directory `directory` belongs to (whose vanishing is a WriteError too)."""
     import orbax.checkpoint as ocp
 
     from cibc_jax import diskfull
@@ -155,10 +162,10 @@ def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int) -> st
     needed = sum(_size(x) * np.dtype(x.dtype).itemsize for x in _flat(arrays).values())
     final = os.path.join(directory, f"{PREFIX}{iteration:09d}")
     tmp = final + ".tmp"
-    with diskfull.writing("a checkpoint", directory, needed):   # says the room left once the debris is gone
+    with diskfull.writing("a checkpoint", directory, needed, root=root):   # says the room left once the debris is gone
         try:
             with orbax_reports.contained():
-                os.makedirs(directory, exist_ok=True)
+                durable.make_dir(directory, durably)   # not makedirs: a vanished run directory is an error
                 for path in glob.glob(glob.escape(tmp) + "*"):
                     shutil.rmtree(path)
                 with ocp.StandardCheckpointer() as ckpt:
@@ -166,21 +173,26 @@ def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int) -> st
                 with open(os.path.join(tmp, META), "w") as f:
                     json.dump({**meta, "iteration": iteration, "empty_leaves": empty, "saved_at": time.time(),
                                "files": checkpoint_files.file_sums(tmp)}, f, indent=1)
-        except BaseException as err:
+                durable.fsync_tree(tmp, durably)   # the arrays, orbax's metadata, meta.json and their folders
+        except BaseException:
             for path in glob.glob(glob.escape(tmp) + "*"):   # ours and orbax's temporaries: nothing half-written stays
                 shutil.rmtree(path, ignore_errors=True)
-            if isinstance(err, Exception) and diskfull.fault_of(err) is not None:
-                orbax_reports.after_failure()   # its background writes report the fault again later
             raise
-    old = None
-    if os.path.exists(final):  # the same iteration again (a stop, then the end): the newer state wins
-        old = f"{final}.old"
-        os.replace(final, old)
-    os.replace(tmp, final)  # a kill between the renames leaves .old and .tmp: recover_interrupted resolves them
-    if old:
-        shutil.rmtree(old, ignore_errors=True)
-    for _, stale in listing(directory)[:-keep]:
-        shutil.rmtree(stale, ignore_errors=True)
+        old = None
+        if os.path.exists(final):  # the same iteration again (a stop, then the end): the newer state wins
+            old = f"{final}.old"
+            durable.replace(final, old, durably)
+        # A kill between the renames leaves .old and .tmp: recover_interrupted resolves them. The new
+        # copy's rename is synced before anything it replaces is removed.
+        durable.replace(tmp, final, durably)
+        if old:
+            durable.remove_tree(old, durably)
+        kept = listing(directory)[-keep:]
+        for _, stale in listing(directory)[:-keep]:
+            durable.remove_tree(stale, durably)
+        for it, aside in checkpoint_files.unreadable(directory):
+            if it < kept[0][0]:
+                durable.remove_tree(aside, durably)
     return final
 
 
@@ -229,7 +241,7 @@ def restore(directory: str, template: Any, cfg: TrainConfig, warn: Callable[[str
         except UnreadableCheckpoint as err:
             skipped.append((path, err.reason))
             if quarantine:
-                os.replace(path, f"{path}.unreadable")
+                checkpoint_files.quarantine(path)
             continue
         if skipped:
             warn("warning: " + _skipped_line(skipped, quarantine) + f"; using {os.path.basename(path)} instead")
@@ -248,6 +260,10 @@ def _skipped_line(skipped: list, quarantine: bool) -> str:
 def _read_meta(path: str) -> dict:
     try:
         return checkpoint_files.read_meta(path)
+    except json.JSONDecodeError as err:   # its own message: the chain's innermost is json's StopIteration
+        empty = os.path.isfile(os.path.join(path, META)) and os.path.getsize(os.path.join(path, META)) == 0
+        raise UnreadableCheckpoint(path, f"{META} is empty" if empty else f"{META} is not JSON: {err.msg} "
+                                   f"(line {err.lineno})") from None
     except (OSError, ValueError) as err:
         raise UnreadableCheckpoint(path, f"{META}: {reason(err)}") from None
 
@@ -318,7 +334,6 @@ def _read_arrays(path: str, template: Any, partial: bool = False) -> Any:
                 with ocp.StandardCheckpointer() as ckpt:
                     restored = ckpt.restore(path, abstract)
     except Exception as err:
-        orbax_reports.after_failure()   # a failed read can leave reads pending that report later
         raise UnreadableCheckpoint(path, reason(err)) from None
     restored = _flat(restored)
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)

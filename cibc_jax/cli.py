@@ -203,7 +203,10 @@ def cache_key_follows_hash_seed(version: str | None = None) -> bool:
 
 def resume_advice(out: str, err) -> str:
     """After a write failed mid-run: the newest intact checkpoint and the command that continues from it."""
-    fix = "free space" if err.full else "make it writable"
+    if getattr(err, "gone", False) and not os.path.isdir(out):
+        return (f"the run directory {out} is gone with its checkpoints: if it was moved or unmounted, bring it back "
+                f"and continue with: {python_command()} -m cibc_jax.train --resume {out}")
+    fix = "free space" if err.full else ("bring it back" if getattr(err, "gone", False) else "make it writable")
     if err.what == "TensorBoard events":
         fix += " (or pass --no-tensorboard)"
     newest = rd.RunDir(out).checkpoints() if os.path.isdir(out) else []
@@ -245,16 +248,12 @@ def main(argv=None) -> int:
             out = args["resume"]
             if "out" in args:
                 raise ConfigError(f"--out does not go with --resume: a resumed run stays in its directory ({out})")
-            saved = rd.RunDir(out).read_config()
+            saved = rd.RunDir(out).config_after_recovery()
             cfg = config_from_flags(args, base=saved)
             diff = differences(saved, cfg)
             if diff and not extend.extends(saved, cfg):
                 raise ConfigError(f"--resume keeps the run's config ({out}/{rd.CONFIG}); these flags change it: "
                                   + "; ".join(diff) + " (only a larger --frames extends a run)")
-            if not diff and runner.is_complete(cfg, out):
-                print(f"run {out} is already complete ({cfg.frames} frames); extend it with --resume {out} "
-                      f"--frames N (N > {cfg.frames})")
-                return 0
         else:
             if "out" in args and not str(args["out"]).strip():
                 raise ConfigError("--out is empty; name a run directory (default: runs/TASK)")
@@ -267,7 +266,7 @@ def main(argv=None) -> int:
     except (ConfigError, rd.RunDirError, rd.CheckpointError) as err:  # nothing usable to run from
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except diskfull.WriteError as err:  # a full disk or an unwritable place: what, where, and how to go on
+    except diskfull.WriteError as err:  # a full disk, an unwritable or vanished place: what, where, how to go on
         print(f"error: {err}; {resume_advice(out, err)}", file=sys.stderr)
         return 2
     except runner.TrainingError as err:
@@ -281,14 +280,18 @@ def main(argv=None) -> int:
             line = (f"stopped by {result.stopped} at frame {result.frames}; checkpoint {result.checkpoint}; continue "
                     f"with: {python_command()} -m cibc_jax.train --resume {result.out}")
         else:
-            line = (f"stopped by {result.stopped} before the first chunk; nothing to resume: run the same command "
-                    f"again to start (the directory {result.out} holds no checkpoint)")
+            line = (f"stopped by {result.stopped} before the first chunk; nothing of this run was saved: run the "
+                    f"same command again to start")
         import signal
         code = stopping.exit_code(int(getattr(signal, result.stopped)))
         if result.abandoned:   # the build or compile still runs in its thread
             _leave_now(line, code)
         print(line, file=sys.stderr)
         return code
+    if result.already_complete:
+        print(f"run {out} is already complete ({cfg.frames} frames); extend it with --resume {out} "
+              f"--frames N (N > {cfg.frames})")
+        return 0
     evals = [r for r in result.rows if r["kind"] == "eval"]
     if result.complete and evals:
         print(f"final eval return per seed: {evals[-1]['eval_return']}  (run directory: {result.out})")

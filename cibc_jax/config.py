@@ -264,6 +264,8 @@ class TrainConfig:
     seed_loop: Literal["map", "vmap"] = _f("map", "how one device runs its seeds: 'map' (one after another) or 'vmap'")
     eval_colors: tuple[str, ...] = _f((), "DMC-GB colour sets ('easy', 'hard') whose evaluation episodes run beside "
                                           "the default ones, in the same program")
+    train_colors: Literal["none", "easy", "hard"] = _f("none", "DMC-GB colour set each training episode draws its "
+                                                       "setting from (domain randomisation); 'none': the default colours")
     probe_every: int = _f(0, "frames between style-bias probes of the encoder (cibc_jax.probe), each at an "
                              "evaluation point: 0 for none")
     probe_states: int = _f(512, "physics states per seed each probe measures")
@@ -322,13 +324,21 @@ class TrainConfig:
 
     def env_kwargs(self, training: bool = True) -> dict:
         """`envs.make`'s keywords for this run's envs. The training program's (`training`) have, with
-        `eval_colors`, a palette of the default colours and each set (the training envs draw only
-        the default row); otherwise (evaluation from a checkpoint) dm_control's own colours."""
+        `eval_colors` or `train_colors`, a palette of the default colours and each set (the training
+        envs draw the default row, or each episode a setting of `train_colors`); otherwise
+        (evaluation from a checkpoint) dm_control's own colours."""
         kwargs = dict(height=self.height, width=self.width, frame_stack=self.frame_stack,
                       action_repeat=self.resolved_action_repeat)
-        if self.eval_colors and training:
-            kwargs["colors"] = ("default", *self.eval_colors)
+        if self.palette_sets and training:
+            kwargs["colors"] = ("default", *self.palette_sets)
         return kwargs
+
+    @property
+    def palette_sets(self) -> tuple[str, ...]:
+        """The DMC-GB sets the training program's palette holds beside the default colours: each
+        `eval_colors` set, and `train_colors` where it is on."""
+        extra = () if self.train_colors == "none" or self.train_colors in self.eval_colors else (self.train_colors,)
+        return (*self.eval_colors, *extra)
 
     @property
     def agent_steps(self) -> int:

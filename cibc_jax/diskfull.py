@@ -1,11 +1,13 @@
-"""Disk and file-system faults: a full disk, or a place that cannot be written, said in one line.
+"""Disk and file-system faults: a full disk, a place that cannot be written, or one that has gone,
+said in one line.
 
 Every write of a run (checkpoints, metrics rows, TensorBoard events, the curve and the videos,
 evaluate's record) goes through `writing(what, directory)`: an OSError of a full disk (ENOSPC,
 EDQUOT) or of an unwritable place (EROFS, EACCES, EPERM; a file where a directory should be),
 also one that orbax or TensorStore wraps in its own message, becomes a `WriteError` whose
-message says what was being written where and how much room there is. The CLI adds the
-checkpoint to resume from.
+message says what was being written where and how much room there is; so does any failure
+while `directory` no longer exists (deleted, moved or unmounted under the run: `gone`). The CLI
+adds the checkpoint to resume from.
 """
 from __future__ import annotations
 
@@ -24,9 +26,10 @@ _READ_ONLY_TEXT = ("Read-only file system",)
 class WriteError(RuntimeError):
     """A write failed for want of space or permission. `full` says which; the message is one line."""
 
-    def __init__(self, message: str, *, what: str, directory: str, full: bool, needed: int | None = None):
+    def __init__(self, message: str, *, what: str, directory: str, full: bool, needed: int | None = None,
+                 gone: bool = False):
         super().__init__(message)
-        self.what, self.directory, self.full, self.needed = what, directory, full, needed
+        self.what, self.directory, self.full, self.needed, self.gone = what, directory, full, needed, gone
 
 
 def fault_of(err: BaseException) -> int | None:
@@ -43,6 +46,26 @@ def fault_of(err: BaseException) -> int | None:
             return errno.EROFS
         err = err.__cause__ or err.__context__
     return None
+
+
+GONE = (errno.ENOENT, errno.ESTALE, errno.ENODEV)
+_GONE_TEXT = ("No such file or directory", "NOT_FOUND")
+
+
+def missing_path(err: BaseException, under: str) -> bool:
+    """Whether `err`'s chain says a path under `under` is missing (deleted, or a stale or unmounted file
+    system): an OSError of that kind naming such a path (or none), or orbax's text naming one."""
+    seen, under = set(), os.path.abspath(under)
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, OSError) and err.errno in GONE:
+            named = err.filename
+            if named is None or os.path.abspath(str(named)).startswith(under):
+                return True
+        elif any(t in str(err) for t in _GONE_TEXT) and under in str(err):
+            return True
+        err = err.__cause__ or err.__context__
+    return False
 
 
 def existing(path: str) -> str:
@@ -65,6 +88,10 @@ def human(n: float) -> str:
     return f"{int(n)} bytes"
 
 
+def gone_message(what: str, directory: str) -> str:
+    return f"cannot write {what} in {directory}: the directory is gone (deleted, moved or unmounted)"
+
+
 def message(what: str, directory: str, code: int, needed: int | None = None) -> str:
     if code in NO_SPACE:
         room = f"{human(free_bytes(directory))} free"
@@ -74,8 +101,10 @@ def message(what: str, directory: str, code: int, needed: int | None = None) -> 
 
 
 @contextlib.contextmanager
-def writing(what: str, directory: str, needed: int | None = None):
-    """Faults of a full disk or an unwritable place inside the block become one `WriteError`."""
+def writing(what: str, directory: str, needed: int | None = None, root: str | None = None):
+    """Faults of a full disk or an unwritable place inside the block become one `WriteError`; so does a
+    missing path under `root` (default: `directory`; a run's folder, `directory` being inside it)
+    where `root` itself is gone."""
     try:
         yield
     except WriteError:
@@ -83,6 +112,10 @@ def writing(what: str, directory: str, needed: int | None = None):
     except Exception as err:
         code = fault_of(err)
         if code is None:
+            place = root or directory
+            if not os.path.isdir(place) and missing_path(err, place):
+                raise WriteError(gone_message(what, place), what=what, directory=directory, full=False,
+                                 needed=needed, gone=True) from None
             raise
         raise WriteError(message(what, directory, code, needed), what=what, directory=directory,
                          full=code in NO_SPACE, needed=needed) from None

@@ -55,6 +55,8 @@ def evaluate(run_path: str, frames: int | None = None, episodes: int | None = No
     from cibc_jax.schedule import make_schedule
 
     run = rd.RunDir(run_path)
+    for line in run.recover_when_idle():   # what a kill left (a save, an --overwrite), as a start would
+        say(f"note: {line}")
     if not os.path.isfile(run.file(rd.CONFIG)):
         raise rd.RunDirError(f"{run_path} has no config.json; is it a run directory?")
     cfg = run.read_config()
@@ -107,8 +109,11 @@ def restore_agents(run, cfg, agent, env, frames: int | None = None, say=print):
     import jax
     import numpy as np
 
+    from cibc_jax import checkpoints as ck
+    from cibc_jax import extend
     from cibc_jax import run_dir as rd
     from cibc_jax import seeds
+    from cibc_jax.config import ConfigError, TrainConfig
     from cibc_jax.schedule import make_schedule
 
     iteration = None
@@ -122,7 +127,16 @@ def restore_agents(run, cfg, agent, env, frames: int | None = None, say=print):
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
     template = jax.eval_shape(lambda k: seeds.init_seeds(agent, k, env.observation_shape, env.action_size), keys)
     template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), template)
-    return run.restore(template, cfg, warn=say, part="agents", iteration=iteration, quarantine=False)
+
+    def shorter(saved: dict):   # a checkpoint of the shorter run this one extends: the same agents
+        try:
+            was = TrainConfig.from_dict(saved)
+        except (ConfigError, TypeError, KeyError):
+            return None
+        return (template, was) if extend.extends(was, cfg) else None
+    tree, it, _ = ck.restore(run.checkpoint_dir, template, cfg, say, part="agents", iteration=iteration,
+                             quarantine=False, older=shorter)
+    return tree, it
 
 
 def env_kwargs(cfg, colors: str | None = None) -> dict:

@@ -1,30 +1,53 @@
-"""orbax's and TensorStore's own reports of a failed save or read, kept off the terminal by filters
-that drop those reports alone.
+"""orbax's and TensorStore's own reports of a failed save or read, kept off the terminal for the
+length of the checkpoint operation, by filters that drop those reports alone.
 
 A failed checkpoint write or read is said in one line by its caller (`diskfull`, `checkpoints`).
-orbax and TensorStore also report it themselves, at length and sometimes later: absl log lines,
+orbax and TensorStore also report it themselves, at length: absl log records from orbax's files,
 tracebacks of their worker threads, asyncio's "Task exception was never retrieved" of their
-background writes, and "Exception ignored in <coroutine ...>" when those are collected (even at
-interpreter exit), and TensorStore's callbacks into an event loop that orbax has closed, which
-its threads print through `sys.excepthook` (asyncio's `call_soon_threadsafe`: "RuntimeError: Event
-loop is closed", from a thread that is not the main one). `contained()` drops these during a checkpoint operation, and `after_failure()`
-keeps dropping them for the rest of the process once one has failed. Every filter drops only a
-report whose traceback or text comes from orbax or TensorStore; any other thread's exception,
-asyncio error, unraisable error or output goes where it always goes. Nothing swaps
-`sys.stdout`/`sys.stderr` or changes the asyncio logger's level.
+background writes, and TensorStore's callbacks into an event loop that orbax has closed, which its
+C++ threads print through `sys.excepthook` ("RuntimeError: Event loop is closed" from asyncio's
+`call_soon_threadsafe`). `contained()` drops these while the operation runs. Nothing outlives it:
+
+- its hooks (`sys.excepthook`, `threading.excepthook`, `sys.unraisablehook`) and its filters
+  (on the absl, orbax, tensorstore and asyncio loggers) are removed when the block ends, each
+  dropping only a report whose traceback or source file is orbax's or TensorStore's;
+- no logger level, warning filter, stream or asyncio setting is changed;
+- a failure inside the block leaves TensorStore operations in flight whose completions would call
+  into orbax's closed event loops after the block: those loops alone (orbax's private, closed
+  ones, found through the futures still waiting on them) are made to drop such late calls
+  (`_quiet_abandoned_loops`), so nothing reports later and no process-wide hook is needed.
 """
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import functools
 import gc
 import logging
+import os
 import sys
 import threading
-import warnings
 
 SOURCES = ("orbax", "tensorstore")
-# Their own loggers (orbax logs through absl's); raised to CRITICAL inside `contained()`.
-OWN_LOGGERS = ("absl", "orbax", "tensorstore")
+# orbax logs through absl's logger; the others are theirs and asyncio's (their tasks' reports).
+FILTERED_LOGGERS = ("absl", "orbax", "tensorstore", "asyncio")
+
+
+@functools.lru_cache(maxsize=1)
+def source_dirs() -> tuple[str, ...]:
+    """The folders of the installed orbax and TensorStore packages (a report is theirs when its
+    code lives there; a user's `orbax_stuff/train.py` is not)."""
+    import importlib.util
+    dirs = []
+    for name in SOURCES:
+        spec = importlib.util.find_spec(name)
+        for place in list(getattr(spec, "submodule_search_locations", None) or []) if spec else []:
+            dirs.append(os.path.realpath(place) + os.sep)
+    return tuple(dirs)
+
+
+def _theirs(filename: str) -> bool:
+    return bool(filename) and os.path.realpath(filename).startswith(source_dirs())
 
 
 def _frames(exc: BaseException | None) -> list[str]:
@@ -40,9 +63,9 @@ def _frames(exc: BaseException | None) -> list[str]:
 
 
 def from_sources(exc: BaseException | None = None, *texts) -> bool:
-    """Whether an exception's traceback runs through orbax or TensorStore, or a text names them."""
-    return any(s in f for f in _frames(exc) for s in SOURCES) or any(
-        s in str(t).lower() for t in texts for s in SOURCES)
+    """Whether an exception's traceback runs through orbax's or TensorStore's code, or a text names a
+    file of theirs (asyncio's reports of their tasks print the coroutine's file)."""
+    return any(_theirs(f) for f in _frames(exc)) or any(d.rstrip(os.sep) in str(t) for t in texts for d in source_dirs())
 
 
 def closed_loop_callback(exc: BaseException | None) -> bool:
@@ -53,23 +76,28 @@ def closed_loop_callback(exc: BaseException | None) -> bool:
             and any(f.endswith(("asyncio/base_events.py", "asyncio\\base_events.py")) for f in _frames(exc)))
 
 
-class _AsyncioFilter(logging.Filter):
-    """asyncio's records of orbax's or TensorStore's tasks (never retrieved, or failed callbacks)."""
+class _OwnRecords(logging.Filter):
+    """Drops a log record that orbax or TensorStore made (its source file, or the exception it
+    carries, is theirs); every other record of the same logger passes."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
-        return not from_sources(exc, record.getMessage(), getattr(record, "msg", ""))
+        if _theirs(record.pathname) or from_sources(exc):
+            return False
+        if record.name == "asyncio":   # asyncio's reports of their tasks name them in the text
+            return not from_sources(None, record.getMessage(), getattr(record, "msg", ""))
+        return True
 
 
-_FILTER = _AsyncioFilter()
-_installed = {"count": 0, "forever": False, "hooks": None}
+_FILTER = _OwnRecords()
+_state = {"count": 0, "hooks": None}
 _lock = threading.Lock()
 
 
 def _install() -> None:
     with _lock:
-        _installed["count"] += 1
-        if _installed["hooks"] is not None:
+        _state["count"] += 1
+        if _state["hooks"] is not None:
             return
         previous_unraisable, previous_thread, previous_except = sys.unraisablehook, threading.excepthook, sys.excepthook
 
@@ -88,16 +116,17 @@ def _install() -> None:
                 return
             previous_except(kind, value, tb)
         sys.unraisablehook, threading.excepthook, sys.excepthook = unraisable, thread_exception, except_hook
-        logging.getLogger("asyncio").addFilter(_FILTER)
-        _installed["hooks"] = (unraisable, thread_exception, except_hook, previous_unraisable, previous_thread,
-                               previous_except)
+        for name in FILTERED_LOGGERS:
+            logging.getLogger(name).addFilter(_FILTER)
+        _state["hooks"] = (unraisable, thread_exception, except_hook, previous_unraisable, previous_thread,
+                           previous_except)
 
 
 def _uninstall() -> None:
     with _lock:
-        _installed["count"] -= 1
-        hooks = _installed["hooks"]
-        if _installed["count"] > 0 or _installed["forever"] or hooks is None:
+        _state["count"] -= 1
+        hooks = _state["hooks"]
+        if _state["count"] > 0 or hooks is None:
             return
         unraisable, thread_exception, except_hook, previous_unraisable, previous_thread, previous_except = hooks
         # Put back what was there, unless someone replaced our hook meanwhile (then theirs stays).
@@ -107,37 +136,64 @@ def _uninstall() -> None:
             threading.excepthook = previous_thread
         if sys.excepthook is except_hook:
             sys.excepthook = previous_except
-        logging.getLogger("asyncio").removeFilter(_FILTER)
-        _installed["hooks"] = None
+        for name in FILTERED_LOGGERS:
+            logging.getLogger(name).removeFilter(_FILTER)
+        _state["hooks"] = None
+
+
+def installed() -> bool:
+    """Whether `contained()`'s hooks and filters are in place now (tests: never after the block)."""
+    return _state["hooks"] is not None
+
+
+def _drop_call(*args, **kwargs) -> None:
+    return None
+
+
+def _orbax_task(task) -> bool:
+    coro = task.get_coro()
+    code = getattr(coro, "cr_code", None) or getattr(coro, "gi_code", None)
+    return code is not None and _theirs(code.co_filename)
+
+
+def _quiet_abandoned_loops() -> int:
+    """orbax's closed event loops that its tasks still wait on (TensorStore operations a failure left
+    in flight): each is made to drop the calls those operations make when they complete
+    (`call_soon_threadsafe`, and `call_exception_handler` for their tasks' reports when collected).
+    Only closed loops with a pending task of orbax's code are touched; returns how many. Never
+    raises (the failure that led here is what the caller must see)."""
+    try:
+        loops = set()
+        for obj in gc.get_objects():
+            try:
+                if not isinstance(obj, asyncio.Future) or obj.done():
+                    continue
+                loop = obj.get_loop()
+            except Exception:   # a dead weak proxy, a future without a loop
+                continue
+            if loop.is_closed():
+                loops.add(loop)
+        quieted = 0
+        for loop in loops:
+            if any(not t.done() and _orbax_task(t) for t in asyncio.all_tasks(loop)):
+                loop.call_soon_threadsafe = _drop_call
+                loop.call_exception_handler = _drop_call
+                quieted += 1
+        return quieted
+    except Exception:
+        return 0
 
 
 @contextlib.contextmanager
 def contained():
-    """During a checkpoint operation: orbax's and TensorStore's loggers at CRITICAL, their reports
-    filtered (see the module docstring) and their warnings ignored; what a failure leaves pending is
-    collected before the block ends, so its reports come while the filters hold."""
-    loggers = [logging.getLogger(n) for n in OWN_LOGGERS]
-    levels = [lg.level for lg in loggers]
+    """During a checkpoint operation: orbax's and TensorStore's reports dropped (see the module
+    docstring); after a failure inside, what it left in flight cannot report later."""
     _install()
-    for lg in loggers:
-        lg.setLevel(logging.CRITICAL)
     try:
-        with warnings.catch_warnings():
-            for source in SOURCES:
-                warnings.filterwarnings("ignore", module=rf"{source}(\..*)?$")
-            try:
-                yield
-            finally:
-                gc.collect()
+        yield
+    except BaseException:
+        _quiet_abandoned_loops()
+        gc.collect()   # their collected tasks report now, while the filters hold
+        raise
     finally:
-        for lg, level in zip(loggers, levels):
-            lg.setLevel(level)
         _uninstall()
-
-
-def after_failure() -> None:
-    """A save or read has failed: orbax's later reports of it (at collection, at exit) are dropped
-    for the rest of the process; everything else still reaches stderr."""
-    _install()
-    with _lock:
-        _installed["forever"] = True

@@ -284,6 +284,8 @@ def probe_run(run_path: str, frames: int | None = None, settings: ProbeSettings 
     from cibc_jax.schedule import make_schedule
 
     run = rd.RunDir(run_path)
+    for line in run.recover_when_idle():   # what a kill left (a save, an --overwrite), as a start would
+        say(f"note: {line}")
     if not os.path.isfile(run.file(rd.CONFIG)):
         raise rd.RunDirError(f"{run_path} has no config.json; is it a run directory?")
     cfg = run.read_config()

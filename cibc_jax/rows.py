@@ -8,6 +8,8 @@ from typing import Iterable
 
 import numpy as np
 
+from cibc_jax import durable
+
 METRICS, DROPPED = "metrics.jsonl", "metrics.dropped.jsonl"
 
 
@@ -15,10 +17,18 @@ def append(run_path: str, rows: Iterable[dict]) -> None:
     """Append rows (strict JSON) to RUN/metrics.jsonl, synced to disk."""
     text = "".join(json.dumps(row, allow_nan=False) + "\n" for row in rows)
     if text:
-        with open(os.path.join(run_path, METRICS), "a") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
+        _append_synced(os.path.join(run_path, METRICS), text)
+
+
+def _append_synced(path: str, text: str) -> None:
+    """Append to a file and sync it; a file this creates has its directory entry synced too."""
+    created = not os.path.exists(path)
+    with open(path, "a") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    if created:
+        durable.fsync_parent(path)
 
 
 def drop_after(run_path: str, iteration: int) -> int:
@@ -37,8 +47,7 @@ def drop_after(run_path: str, iteration: int) -> int:
             continue
         (drop if row.get("logged_at", row.get("iteration", 0)) > iteration else keep).append(line)
     if drop:
-        with open(os.path.join(run_path, DROPPED), "a") as f:
-            f.writelines(drop)
+        _append_synced(os.path.join(run_path, DROPPED), "".join(drop))   # kept before they leave metrics.jsonl
         write_atomic(path, "".join(keep))
     return len(drop)
 
@@ -82,10 +91,5 @@ def eval_curve(run_dir: str, key: str = EVAL_RETURN) -> tuple[np.ndarray, np.nda
 
 
 def write_atomic(path: str, text: str) -> None:
-    """Replace `path` with `text` whole or not at all."""
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Replace `path` with `text` whole or not at all, durably (`durable.write_atomic`)."""
+    durable.write_atomic(path, text)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shutil
 import sys
 import time
 from typing import Callable
@@ -21,7 +20,7 @@ from cibc_jax import artefacts, checkpoint_size, diskfull, envs, extend, loop, p
 from cibc_jax import tensorboard as tb
 from cibc_jax import run_dir as rd
 from cibc_jax.agent import check_agent, make_agent
-from cibc_jax.config import ConfigError, TrainConfig
+from cibc_jax.config import ConfigError, TrainConfig, differences
 from cibc_jax.schedule import Schedule, make_schedule
 
 
@@ -38,6 +37,7 @@ class TrainResult:
     frames: int           # frames per seed trained so far
     checkpoint: str | None  # the newest checkpoint
     abandoned: bool = False  # stopped while building or compiling: that work still runs in a daemon thread
+    already_complete: bool = False  # a resume of a run whose final checkpoint was already whole: nothing ran
 
 
 def check_replay_fits(cfg: TrainConfig, env: envs.Env, devices: list) -> None:
@@ -134,14 +134,16 @@ def _say(message: str) -> None:
 
 
 def is_complete(cfg: TrainConfig, out: str) -> bool:
-    """Whether the run in `out` has logged its final evaluation (read from its rows, nothing built)."""
+    """Whether the run in `out` is complete: its final checkpoint exists and verifies (the final
+    evaluation's rows and the final artefacts are written before it). Read only."""
     schedule = make_schedule(cfg)
-    final = schedule.frames(schedule.total_iterations)
-    return any(r.get("frames") == final for r in rd.read_rows(out, "eval")) if os.path.isdir(out) else False
+    return os.path.isdir(out) and rd.RunDir(out).final_checkpoint(schedule.total_iterations) is not None
 
 
 def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite: bool = False):
-    """Everything that can fail before the run directory is touched: devices, env, memory, directory."""
+    """Everything that can fail before the run directory is touched: the agent, devices, directory
+    (a file, unwritable, or a folder that holds no run of ours), the config against the run's, the
+    env and memory. What depends on the directory's checkpoints is decided under its lock (`_decide`)."""
     check_agent(agent)
     used = seeds.resolve_devices(devices, cfg.seeds)
     run = rd.RunDir(out)
@@ -149,40 +151,72 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
     if resume and overwrite:
         raise ConfigError("--resume and --overwrite exclude each other")
     if resume:
-        saved = run.read_config()
-        if not extend.extends(saved, cfg):
-            run.check_config(cfg)
-        else:
-            extend.check_extension(saved, cfg)
-    elif run.started() and not overwrite:
-        raise rd.RunDirError(f"run directory {out} holds a run; pass --resume {out} or --overwrite")
+        _check_resumed_config(run.config_after_recovery(), cfg)
+    else:
+        run.check_not_foreign(overwrite)
     schedule = make_schedule(cfg)
     env = envs.make(cfg.task, **cfg.env_kwargs())
     check_replay_fits(cfg, env, used)
     return used, run, schedule, env
 
 
+def _check_resumed_config(saved: TrainConfig, cfg: TrainConfig) -> None:
+    if not extend.extends(saved, cfg):
+        diff = differences(saved, cfg)
+        if diff:
+            raise ConfigError("the config differs from the run's config.json: " + "; ".join(diff))
+    else:
+        extend.check_extension(saved, cfg)
+
+
+def _decide(cfg: TrainConfig, run: rd.RunDir, schedule: Schedule, resume: bool, overwrite: bool,
+            say: Callable[[str], None]) -> str | None:
+    """Under the lock, after recovery: refuse a fresh start over a run, and find a resumed run
+    complete (returns its final checkpoint) or say that it redoes its end."""
+    if resume:
+        saved = run.read_config()
+        _check_resumed_config(saved, cfg)
+        if extend.extends(saved, cfg):
+            return None
+        final = run.final_checkpoint(schedule.total_iterations)
+        if final is not None:
+            return final
+        end = schedule.frames(schedule.total_iterations)
+        if any(r.get("frames") == end for r in run.read_rows("eval")):
+            found = run.checkpoints()
+            since = f"frame {schedule.frames(found[-1][0])}" if found else "the beginning"
+            say(f"note: {run.path} logged its final evaluation but its final checkpoint is missing (a kill or a "
+                f"full disk during the last save): redoing the end from {since}; the rows logged since are "
+                f"logged again (the earlier ones move to {rd.DROPPED})")
+    elif run.started() and not overwrite:
+        raise rd.RunDirError(f"run directory {run.path} holds a run; pass --resume {run.path} or --overwrite")
+    return None
+
+
 def checkpoint_room(cfg: TrainConfig, agent, env: envs.Env, run: rd.RunDir, schedule: Schedule, used,
                     ignore_disk_space: bool = False, replacing: bool = False, carry=None) -> str:
     """The checkpoints' estimate against the free space under the run directory, as the line a run
-    says before it writes anything; ConfigError (one line) where the newest `keep` and one being
-    written cannot fit, unless `ignore_disk_space`. A checkpoint's size is `checkpoint_size.estimate`
-    of the run's fresh `carry` (built here where not given) with its replay buffers as full as the
-    run's end leaves them. `replacing`: the run there is to be removed (--overwrite), so its
-    checkpoints count as none and its bytes as free."""
+    says before it writes anything; ConfigError (one line) where the checkpoints cannot fit, unless
+    `ignore_disk_space`. A checkpoint's size is `checkpoint_size.estimate` of the run's fresh `carry`
+    (built here where not given) with its replay buffers as full as the run's end leaves them; the
+    newest `keep` and one being written must fit. `replacing`: the run there is to be replaced
+    (--overwrite); it stays, set aside, until this run's first checkpoint is whole, so that one must
+    fit beside it, and the rest in the room it then frees."""
     if carry is None:
         carry = fresh_carry(cfg, agent, env, _layout(cfg, schedule, env), used)
     each = checkpoint_size.estimate(carry, schedule.total_iterations)
     have = 0 if replacing else len(run.checkpoints())
-    need = each * max(0, cfg.keep_checkpoints + 1 - have)
-    free = diskfull.free_bytes(run.path) + (_tree_bytes(run.path) if replacing else 0)
+    free = diskfull.free_bytes(run.path)
+    old = _tree_bytes(run.path) if replacing else 0
+    need = max(each if replacing else 0, each * max(0, cfg.keep_checkpoints + 1 - have) - old)
     line = (f"checkpoints: about {diskfull.human(each)} each (compressed; the replay buffers as full as the "
             f"run leaves them), keeping {cfg.keep_checkpoints}; "
             f"{diskfull.human(free)} free under {run.path}")
     if need > free and not ignore_disk_space:
+        beside = " (the first beside the run it replaces)" if replacing else ""
         raise ConfigError(f"{line}: the checkpoints may need {diskfull.human(need)} more (the newest "
-                          f"{cfg.keep_checkpoints} and one being written); free space, lower --keep-checkpoints "
-                          f"or --replay-capacity, or pass --ignore-disk-space to run anyway")
+                          f"{cfg.keep_checkpoints} and one being written{beside}); free space, lower "
+                          f"--keep-checkpoints or --replay-capacity, or pass --ignore-disk-space to run anyway")
     return line
 
 
@@ -201,12 +235,15 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     Seeds are sharded over `devices` ('all' or a count; multi-host: call
     `jax.distributed.initialize()` first and every process runs this same function).
     `stop_after_iterations` ends the call (with a checkpoint) after that many iterations.
-    `overwrite` replaces a run already in `out` (only once everything else has checked out).
+    `overwrite` replaces a run of this project already in `out` (refused for a folder that holds
+    none): it is set aside in one rename once every check has passed, and removed at this run's
+    first whole checkpoint; a run that ends before that puts it back.
     `tensorboard` also writes TensorBoard events under `out/tb/` (where tensorboardX is installed).
     `ignore_disk_space` runs even where the checkpoints' estimate does not fit the free space.
     Raises ConfigError, RunDirError, CheckpointError or TrainingError with a one-line
     message; nothing is written before the config, devices, memory, disk space and directory
-    check out. A full disk or an unwritable place later is a `diskfull.WriteError` (one line).
+    check out (the directory's lock aside, taken before the build and removed on a refusal). A
+    full disk, an unwritable place or a vanished directory later is a `diskfull.WriteError` (one line).
     """
     agent = agent or make_agent(cfg)
     used, run, schedule, env = prepare(cfg, out, agent, resume, devices, overwrite)
@@ -215,47 +252,70 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     if cfg.replay_size < cfg.replay_capacity:
         say(f"note: the replay buffers hold {cfg.replay_size} transitions per seed, all this run stores "
             f"(--replay-capacity {cfg.replay_capacity} would be memory for nothing)")
-    say("building the agents, replay buffers and envs...")
     # From here on signals are answered (stopping.py): before the first chunk a stop is final at once
-    # (the CLI's one line), so no Ctrl-C lands between the build, the checks and the run as a traceback.
+    # (the CLI's one line), so no Ctrl-C lands between the lock, the build, the checks and the run as a traceback.
     with stopping.StopRequests(message=None) as stop:
+        run.lock()   # before the build: a second process is refused at once
+        try:
+            return _train_under_lock(cfg, agent, used, run, schedule, env, resume, overwrite, progress,
+                                     stop_after_iterations, say, tensorboard, ignore_disk_space, stop)
+        finally:
+            if run.holds_aside():   # ended before its first checkpoint: the run it was to replace comes back
+                _put_back(run, say)
+            run.unlock()
+
+
+def _put_back(run: rd.RunDir, say: Callable[[str], None]) -> None:
+    try:
+        if run.has_whole_checkpoint():   # a save that ended while it removed the old run: the new one stands
+            run.drop_aside()
+            return
+        run.put_back()
+        say(f"note: this run ended before its first checkpoint; the run it was to replace is back in {run.path}")
+    except (OSError, rd.RunDirError) as err:   # e.g. the file system went away under the run
+        say(f"note: this run ended before its first checkpoint; the run it was to replace is kept in {run.aside} "
+            f"({getattr(err, 'strerror', None) or err}); the next start with this --out puts it back")
+
+
+def _train_under_lock(cfg, agent, used, run, schedule, env, resume, overwrite, progress, stop_after_iterations, say,
+                      tensorboard, ignore_disk_space, stop) -> TrainResult:
+    """The directory locked: recovery, the decisions that read it, the build, the room, the run."""
+    try:
+        for line in run.recover():
+            say(f"note: {line}")
+        if overwrite:   # again under the lock: what the recovery left is what is replaced
+            run.check_not_foreign(overwrite)
+        final = _decide(cfg, run, schedule, resume, overwrite, say)
+        if final is not None:
+            end = schedule.total_iterations
+            return TrainResult(out=run.path, rows=[], stopped=None, complete=True, frames=schedule.frames(end),
+                               checkpoint=final, already_complete=True)
+        say("building the agents, replay buffers and envs...")
         # The fresh carry: the room check's sample and the run's start (or a restore's template). Nothing is written.
         try:
             fresh = stopping.in_thread(lambda: fresh_carry(cfg, agent, env, _layout(cfg, schedule, env), used),
                                        stop=stop)
         except stopping.Abandoned:
             return _abandoned(run, schedule, resume, stop)
-        if overwrite and run.exists():
-            # Every check first (a refusal leaves the old run as it was), then the old run goes.
-            room = checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, replacing=True,
-                                   carry=fresh)
-            run.lock()  # no other process may be using what is about to go
-            run.unlock()
-            shutil.rmtree(run.path)
-            run.create()
-            say(room)
-        else:
-            created = not os.path.isdir(run.path)
-            run.create()   # a directory that cannot be made says so first; the room is measured where it is
-            try:
-                say(checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, carry=fresh))
-            except ConfigError:
-                if created:
-                    shutil.rmtree(run.path, ignore_errors=True)   # refused: nothing of this run stays
-                raise
-        run.lock()
-        try:
-            return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
-                                 tensorboard, stop, fresh)
-        finally:
-            run.unlock()
+        replacing = overwrite and run.is_ours()
+        room = checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, replacing=replacing,
+                               carry=fresh)
+    except BaseException:
+        run.give_up()   # refused: what this start made (its lock file, folders) goes again
+        raise
+    if replacing:
+        run.set_aside()
+        say(f"note: the run in {run.path} is set aside as {run.aside} until this run's first checkpoint")
+    say(room)
+    return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
+                         tensorboard, stop, fresh)
 
 
 def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say, tensorboard,
                   stop, fresh=None):
     events = None
     if tensorboard and tb.available():
-        with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb")):
+        with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb"), root=run.path):
             events = tb.EventWriter(run.path, cfg.seeds)
     elif tensorboard:
         say("note: tensorboardX is not installed: no TensorBoard events (metrics.jsonl has every row)")
@@ -273,7 +333,8 @@ def _layout(cfg: TrainConfig, schedule: Schedule, env: envs.Env) -> loop.Layout:
         cohorts=schedule.cohorts(env.max_agent_steps),
         eval_iterations=schedule.eval_iterations, episode_steps=env.max_agent_steps,
         updates=schedule.updates_per_iteration, init_steps=cfg.init_steps,
-        batch_size=cfg.batch_size, seed_loop=cfg.seed_loop, eval_colors=cfg.eval_colors)
+        batch_size=cfg.batch_size, seed_loop=cfg.seed_loop, eval_colors=cfg.eval_colors,
+        train_colors=cfg.train_colors)
 
 
 def _program_key(cfg: TrainConfig, agent, layout: loop.Layout, used) -> tuple:
@@ -312,9 +373,6 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     for warning in schedule.warnings:
         say(f"warning: {warning}")
     layout = _layout(cfg, schedule, env)
-    recovered = run.recover_interrupted_checkpoints()
-    if recovered:
-        say("note: checkpoint saves that did not end (a kill or a full disk): " + "; ".join(recovered))
     try:
         stop.message = None   # a stop now is final at once: the CLI's stop line is the only one
         carry, checkpoint = _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say, stop, fresh)
@@ -332,14 +390,6 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
             pass
     finally:
         host.bar.close()
-    if host.complete():
-        with diskfull.writing(f"the final artefacts ({rd.VIDEO}, {rd.TRANSFER})", run.path):
-            _final_artefacts(cfg, agent, env, host.carry, run)
-        if events is not None and os.path.isfile(run.file(rd.TRANSFER)):
-            from PIL import Image
-            with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb")):
-                events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
-                             schedule.frames(host.iteration))
     return host.result()
 
 
@@ -372,11 +422,13 @@ def _prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, sa
 
     restored, iteration, read_with = run.restore_extending(carry, cfg, older, warn=say)
     checkpoint = run.checkpoints()[-1][1]
-    if read_with != cfg:  # the longer run continues from here; its checkpoints and config say so from now on
+    if read_with != cfg:  # the longer run continues from here; its config and checkpoints say so from now on
         carry = extend.extended_carry(restored, shorter["layout"], layout, carry)
+        # The config first: a kill between the two leaves the longer config beside the shorter run's
+        # checkpoints, which a resume extends again and evaluate and the probe read (never the reverse).
+        run.write_config(cfg)
         checkpoint = run.save(carry, iteration, {"config": cfg.to_dict(), "frames": schedule.frames(iteration)},
                               cfg.keep_checkpoints)
-        run.write_config(cfg)
         say(f"extending {run.path} from {read_with.frames} to {cfg.frames} frames")
     else:
         carry = restored
@@ -412,6 +464,7 @@ class _Host:
                  stop_after_iterations, agent=None):
         self.cfg, self.schedule, self.env, self.run, self.say, self.stop, self.events = (
             cfg, schedule, env, run, say, stop, events)
+        self.agent = agent
         self.carry, self.checkpoint = carry, checkpoint
         self.accelerator = used[0].platform != "cpu"
         self.device_label = f"{used[0].platform} {used[0].device_kind}" + (f" x{len(used)}" if len(used) > 1 else "")
@@ -522,7 +575,7 @@ class _Host:
             self.logged.add(int(index))
             self.last_eval = (float(np.nanmean(results[:, index])), s.frames(at))
             if self.events is not None and int(np.asarray(_to_host(carry.evals.video_index))[0]) == int(index):
-                with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb")):
+                with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb"), root=self.run.path):
                     self.events.episode(np.asarray(_to_host(carry.evals.video))[0], s.frames(at))
         return rows
 
@@ -547,7 +600,7 @@ class _Host:
             return
         self.run.append_rows(new_rows)
         if self.events is not None:
-            with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb")):
+            with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb"), root=self.run.path):
                 self.events.rows(new_rows)
         self.rows += new_rows
         if any(r["kind"] in ("eval", "probe") for r in new_rows):
@@ -560,9 +613,23 @@ class _Host:
         due = training and self.iteration in s.checkpoint_iterations and self.iteration < s.total_iterations
         paused = training and self.iteration == self.end < s.total_iterations
         if due or self.stop.requested or self.complete() or paused:
+            if self.complete():   # before the final checkpoint: a run whose final checkpoint is whole has them
+                self._final_artefacts()
             self.checkpoint = self.run.save(self.carry, self.iteration,
                                             {"config": self.cfg.to_dict(), "frames": s.frames(self.iteration)},
                                             self.cfg.keep_checkpoints)
+
+
+    def _final_artefacts(self) -> None:
+        """eval.gif and transfer.png (CIBC) of the final carry, the transfer picture to TensorBoard too."""
+        run = self.run
+        with diskfull.writing(f"the final artefacts ({rd.VIDEO}, {rd.TRANSFER})", run.path):
+            _final_artefacts(self.cfg, self.agent, self.env, self.carry, run)
+        if self.events is not None and os.path.isfile(run.file(rd.TRANSFER)):
+            from PIL import Image
+            with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb"), root=run.path):
+                self.events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),
+                                  self.schedule.frames(self.iteration))
 
 
 def _final_artefacts(cfg: TrainConfig, agent, env, carry, run: rd.RunDir) -> None:

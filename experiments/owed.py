@@ -126,7 +126,7 @@ def _train_config(argv: list[str]):
 def _fields(cfg) -> dict:
     return {"task": cfg.task, "agent": cfg.agent_name, "seeds": cfg.seeds, "frames": cfg.frames,
             "cibc branches": None if cfg.cibc is None else (cfg.cibc.style, cfg.cibc.content),
-            "eval_colors": tuple(cfg.eval_colors)}
+            "eval_colors": tuple(cfg.eval_colors), "train_colors": cfg.train_colors}
 
 
 def expected_fields(entry: Entry) -> dict | None:

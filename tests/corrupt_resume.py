@@ -75,13 +75,35 @@ def main(work: str) -> int:
     extended = os.path.join(work, "extended")
     shutil.copytree(fresh, extended)
     print("== extending 800 -> 1600", file=sys.stderr, flush=True)
+    real_save, config_at_saves = rd.RunDir.save, []
+
+    def save(self, *args, **kwargs):   # what config.json says when each checkpoint of the extension is written
+        config_at_saves.append(self.read_config().frames)
+        return real_save(self, *args, **kwargs)
+    rd.RunDir.save = save
     longer = runner.train(LONGER, extended, resume=True, progress=False, tensorboard=False)
+    rd.RunDir.save = real_save
     before, after = as_logged(rd.read_rows(fresh)), as_logged(rd.read_rows(extended))
     print(json.dumps({"extension": "800->1600", "complete": longer.complete, "frames": longer.frames,
                       "rows_kept": [r for r in after if r["frames"] <= RUN.frames] == before,
                       "eval_frames": [r["frames"] for r in after if r["kind"] == "eval"],
                       "config_frames": rd.RunDir(extended).read_config().frames,
+                      "config_at_saves": sorted(set(config_at_saves)),
                       "last_checkpoint": rd.RunDir(extended).checkpoints()[-1][0]}), flush=True)
+    # A kill between the extension's config and its first checkpoint: the longer config beside the shorter
+    # run's checkpoints. evaluate reads their agents; a resume extends again, to the same rows.
+    from cibc_jax import envs, evaluate
+    from cibc_jax.agent import make_agent
+    killed = os.path.join(work, "killed extension")
+    shutil.copytree(fresh, killed)
+    rd.RunDir(killed).write_config(LONGER)
+    agent = make_agent(LONGER)
+    agents, at = evaluate.restore_agents(rd.RunDir(killed), LONGER, agent, envs.make(LONGER.task, **LONGER.env_kwargs()),
+                                         say=lambda m: print(m, file=sys.stderr))
+    print("== the extension killed after its config", file=sys.stderr, flush=True)
+    again = runner.train(LONGER, killed, resume=True, progress=False, tensorboard=False)
+    print(json.dumps({"killed_extension": True, "evaluate_reads": at, "complete": again.complete,
+                      "rows_equal": as_logged(rd.read_rows(killed)) == after}), flush=True)
     for label, source, cfg, result in (("fresh", fresh, RUN, full), ("extended", extended, LONGER, longer)):
         reference = as_logged(rd.read_rows(source))
         checkpoints = rd.RunDir(source).checkpoints()

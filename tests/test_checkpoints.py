@@ -41,9 +41,14 @@ def test_every_kind_of_damage_resumes_from_the_older_checkpoint_with_one_warning
     records = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
     # The extension kept the rows so far, evaluated on the same grid to the new end (50 -> 100
     # iterations of 16 frames, every 25), and its config and newest checkpoint say 1600 frames.
+    # Every checkpoint of the extension is written with config.json already saying 1600 frames.
     extension = records[0]
     assert extension == {"extension": "800->1600", "complete": True, "frames": 1600, "rows_kept": True,
-                         "eval_frames": [0, 400, 800, 1200, 1600], "config_frames": 1600, "last_checkpoint": 100}
+                         "eval_frames": [0, 400, 800, 1200, 1600], "config_frames": 1600, "config_at_saves": [1600],
+                         "last_checkpoint": 100}
+    # Killed between the extension's config and its checkpoint: evaluate reads the shorter run's newest
+    # agents (iteration 50), and a resume extends again to exactly the uninterrupted extension's rows.
+    assert records[1] == {"killed_extension": True, "evaluate_reads": 50, "complete": True, "rows_equal": True}
     cases = [r for r in records if "resumed_at" in r]
     assert len(cases) == 2 * 8
     for case in cases:

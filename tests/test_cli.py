@@ -198,3 +198,203 @@ def test_a_second_signal_is_one_line_exit_130_and_no_later_signal_interrupts_it(
     assert left == [(130, signal.SIG_IGN, signal.SIG_IGN)]
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("stopped at once by SIGINT") and f"--resume {out}" in lines[0]
+
+
+def _snapshot(path):
+    """Every file under `path` with its bytes (the run's lock file aside: the directory's, never removed)."""
+    return {os.path.relpath(os.path.join(here, f), path): open(os.path.join(here, f), "rb").read()
+            for here, _, files in os.walk(path) for f in files if f != rd.LOCK}
+
+
+@pytest.mark.parametrize("overwrite", [True, False])
+def test_a_folder_that_holds_no_run_of_ours_is_refused_and_left_as_it_was(tmp_path, capsys, monkeypatch, overwrite):
+    """A typo (`--out runs`, `--out .`): --overwrite would have removed everything in it; a fresh run
+    would have written among it. One line, exit 2, nothing touched, nothing built."""
+    folder = tmp_path / "runs"
+    (folder / "walker_walk" / "checkpoints").mkdir(parents=True)   # other runs, and a user's file
+    (folder / "walker_walk" / "config.json").write_text(json_of(TINY))
+    (folder / "notes.txt").write_text("mine")
+    before = _snapshot(folder)
+    monkeypatch.setattr(runner, "fresh_carry", lambda *a, **k: pytest.fail("built before refusing"))
+    monkeypatch.chdir(folder)
+    for out in (str(folder), "."):
+        code = cli.main([*TINY_FLAGS, "--out", out, "--no-progress"] + (["--overwrite"] if overwrite else []))
+        err = capsys.readouterr().err
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert code == 2 and len(lines) == 1, err
+        assert lines[0].startswith(f"error: {out} holds files that are not a cibc_jax run") and "notes.txt" in lines[0]
+        assert _snapshot(folder) == before and not (folder / rd.LOCK).exists()
+
+
+def json_of(cfg):
+    import json
+    return json.dumps(cfg.to_dict())
+
+
+def test_a_run_hidden_by_a_killed_same_iteration_save_is_still_refused(tmp_path, capsys, monkeypatch):
+    """Only `iter_N.old` and `iter_N.tmp` left (a kill between the renames, always so with
+    --keep-checkpoints 1): the recovery runs before the 'holds a run' check, so a plain re-run is
+    refused and nothing of the run moves."""
+    import numpy as np
+    run = rd.RunDir(str(tmp_path / "run"))
+    run.create()
+    run.write_config(TINY)
+    run.append_rows([{"kind": "eval", "eval": 0, "iteration": 0, "frames": 0, "logged_at": 1, "eval_return": [1.0]}])
+    tree = {"w": np.arange(8.0, dtype=np.float32)}
+    final = run.save(tree, 32, {"config": TINY.to_dict()}, keep=1)
+    os.replace(final, final + ".old")
+    run.save({"w": tree["w"] + 1}, 32, {"config": TINY.to_dict()}, keep=1)
+    os.replace(final, final + ".tmp")
+    rows = open(run.file(rd.METRICS)).read()
+    monkeypatch.setattr(runner, "fresh_carry", lambda *a, **k: pytest.fail("built before refusing"))
+    assert cli.main([*TINY_FLAGS, "--out", run.path, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint saves that did not end" in err and "kept its finished save (.tmp verified)" in err
+    assert f"error: run directory {run.path} holds a run; pass --resume" in err
+    assert open(run.file(rd.METRICS)).read() == rows and not os.path.exists(run.file(rd.DROPPED))
+    assert [it for it, _ in run.checkpoints()] == [32]
+
+
+def test_a_directory_in_use_is_refused_before_the_build_and_its_lock_is_never_removed(tmp_path, capsys, monkeypatch):
+    run = rd.RunDir(str(tmp_path / "run"))
+    run.create()
+    run.write_config(TINY)
+    run.lock()   # another trainer
+    try:
+        monkeypatch.setattr(runner, "fresh_carry", lambda *a, **k: pytest.fail("built before refusing"))
+        for extra in ([], ["--overwrite"]):
+            assert cli.main([*TINY_FLAGS, "--out", run.path, "--no-progress", *extra]) == 2
+            assert f"is in use by another process (pid {os.getpid()})" in capsys.readouterr().err
+        assert cli.main(["--resume", run.path, "--no-progress"]) == 2
+        assert "in use by another process" in capsys.readouterr().err
+        assert os.path.isfile(run.file(rd.LOCK)) and not os.path.exists(run.aside)
+        with pytest.raises(rd.RunDirError, match="in use"):   # still held: no second lock was granted
+            rd.RunDir(run.path).lock()
+    finally:
+        run.unlock()
+
+
+def test_a_vanished_run_directory_is_one_line(tmp_path):
+    """Rows, a checkpoint or the curve written into a directory that is gone (deleted, moved,
+    unmounted): a WriteError naming what and where; nothing is made again in its place."""
+    import shutil
+
+    import numpy as np
+
+    from cibc_jax import diskfull
+    run = rd.RunDir(str(tmp_path / "run"))
+    run.create()
+    shutil.rmtree(run.path)
+    with pytest.raises(diskfull.WriteError, match="cannot write the metric rows .* the directory is gone") as err:
+        run.append_rows([{"kind": "train", "frames": 1}])
+    assert err.value.gone and not err.value.full
+    with pytest.raises(diskfull.WriteError, match=f"cannot write a checkpoint in {run.path}: the directory is gone"):
+        run.save({"w": np.zeros(3, np.float32)}, 1, {"config": TINY.to_dict()}, keep=1)
+    assert not os.path.exists(run.path)
+    advice = cli.resume_advice(run.path, err.value)
+    assert advice.startswith(f"the run directory {run.path} is gone with its checkpoints")
+
+
+def test_a_name_beside_the_run_that_no_overwrite_made_is_never_touched(tmp_path, capsys, monkeypatch):
+    """`photos.overwritten` beside a folder of photos, or beside a run: neither is taken for a run
+    that --overwrite set aside. The photos are refused as before; the run resumes or is replaced
+    with the other folder left as it was (an --overwrite refuses to start beside it)."""
+    monkeypatch.setattr(runner, "fresh_carry", lambda *a, **k: pytest.fail("built before refusing"))
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / "precious.jpg").write_bytes(b"jpg")
+    (tmp_path / "photos.overwritten").mkdir()
+    (tmp_path / "photos.overwritten" / "other.txt").write_text("other")
+    before = _snapshot(tmp_path)
+    for extra in ([], ["--overwrite"]):
+        assert cli.main([*TINY_FLAGS, "--out", str(photos), "--no-progress", *extra]) == 2
+        assert "holds files that are not a cibc_jax run" in capsys.readouterr().err
+        assert _snapshot(tmp_path) == before
+    run = _started(tmp_path / "run")
+    (tmp_path / "run.overwritten").mkdir()
+    (tmp_path / "run.overwritten" / "thesis.tex").write_text("mine")
+    assert run.config_after_recovery() == TINY and run.recover() == [] and os.path.isfile(
+        tmp_path / "run.overwritten" / "thesis.tex")
+    assert cli.main([*TINY_FLAGS, "--out", run.path, "--no-progress", "--overwrite"]) == 2
+    assert "run.overwritten exists and is not a run that --overwrite set aside" in capsys.readouterr().err
+    assert (tmp_path / "run.overwritten" / "thesis.tex").read_text() == "mine"
+
+
+def test_a_config_that_names_no_run_is_not_ours(tmp_path):
+    """Nor is one that raises as it is read (a damaged or foreign config.json); and a reader's
+    recovery leaves such a folder alone."""
+    for text in ("{}", '{"frames": 10}', '{"agent": "sac", "task": "x", "frames": 1, "seeds": 1}', b"\xff\xfe\x00"):
+        folder = tmp_path / "f"
+        folder.mkdir(exist_ok=True)
+        (folder / "config.json").write_bytes(text if isinstance(text, bytes) else text.encode())
+        (folder / "precious.csv").write_text("1,2")
+        (folder / "checkpoints" / "iter_000000001.tmp").mkdir(parents=True, exist_ok=True)
+        run = rd.RunDir(str(folder))
+        assert not run.is_ours() and run.foreign() == ["checkpoints", "config.json", "precious.csv"]
+        with pytest.raises(rd.RunDirError, match="not a cibc_jax run"):
+            run.check_not_foreign(True)
+        assert run.recover_when_idle() == [] and os.path.isdir(folder / "checkpoints" / "iter_000000001.tmp")
+
+
+def test_an_overwrite_that_could_not_be_made_whole_is_refused_before_anything(tmp_path, capsys, monkeypatch):
+    """The run directory holding the working directory (`--out .` from inside it): its rename would
+    move the process's working directory into the folder the first checkpoint removes."""
+    monkeypatch.setattr(runner, "fresh_carry", lambda *a, **k: pytest.fail("built before refusing"))
+    run = _started(tmp_path / "run")
+    before = _snapshot(run.path)
+    monkeypatch.chdir(run.path)
+    for out in (".", run.path):
+        assert cli.main([*TINY_FLAGS, "--out", out, "--no-progress", "--overwrite"]) == 2
+        assert "it holds the current directory; run from outside it" in capsys.readouterr().err
+    assert _snapshot(run.path) == before and not os.path.exists(run.aside)
+
+
+def test_a_refused_start_takes_away_exactly_what_it_made(tmp_path, monkeypatch):
+    """Refused after the lock (here by the room check): the folders it made and its lock file go; a
+    folder that existed stays, as it was."""
+    import numpy as np
+
+    from cibc_jax.config import ConfigError
+    carry = {"w": np.zeros(4, np.float32)}
+    monkeypatch.setattr(runner, "fresh_carry", lambda *a, **k: carry)
+    monkeypatch.setattr(runner, "checkpoint_room", lambda *a, **k: (_ for _ in ()).throw(ConfigError("no room")))
+    for out in (tmp_path / "new" / "a" / "b", tmp_path / "empty"):
+        if out.name == "empty":
+            out.mkdir()
+        with pytest.raises(ConfigError):
+            runner.train(TINY, str(out), progress=False, say=lambda m: None)
+    assert sorted(os.listdir(tmp_path)) == ["empty"] and os.listdir(tmp_path / "empty") == []
+
+
+def test_a_lock_file_removed_while_another_process_opened_it_is_not_granted(tmp_path, monkeypatch):
+    """Process B opens `.lock` before its holder A removes it (a refused start taking away what it
+    made) and locks it after A lets go: B's lock is on a file no path names, so it is refused."""
+    from cibc_jax import dir_lock
+    path = str(tmp_path / dir_lock.LOCK)
+    a = dir_lock.take_lock(path, str(tmp_path))
+    opened_by_b = open(path, "a+")
+    os.remove(path)
+    a.close()
+    monkeypatch.setattr(dir_lock, "open", lambda p, mode: opened_by_b, raising=False)
+    with pytest.raises(dir_lock.LockError, match="its lock changed hands"):
+        dir_lock.take_lock(path, str(tmp_path))
+    monkeypatch.undo()
+    dir_lock.take_lock(path, str(tmp_path)).close()   # a fresh one is granted
+
+
+def test_readers_recover_what_a_kill_left_when_no_trainer_is_there(tmp_path):
+    import numpy as np
+    run = rd.RunDir(str(tmp_path / "run"))
+    run.create()
+    run.write_config(TINY)
+    final = run.save({"w": np.arange(8.0, dtype=np.float32)}, 32, {"config": TINY.to_dict()}, keep=1)
+    os.replace(final, final + ".old")   # a kill between a same-iteration save's renames, --keep-checkpoints 1
+    trainer = rd.RunDir(run.path)
+    trainer.lock()
+    try:
+        assert rd.RunDir(run.path).recover_when_idle() == [] and run.checkpoints() == []   # in use: left alone
+    finally:
+        trainer.unlock()
+    lines = rd.RunDir(run.path).recover_when_idle()
+    assert len(lines) == 1 and "kept its previous save (.old)" in lines[0]
+    assert [it for it, _ in run.checkpoints()] == [32]

@@ -216,6 +216,30 @@ def test_auto_reset_redraws_each_episode_within_each_envs_set(pendulum):
     assert len(np.unique(rows[:, 0])) > 1      # a new setting per episode
 
 
+def test_train_colors_give_the_training_envs_a_set_and_leave_the_evaluation_envs_default():
+    """`--train-colors easy`: the palette holds the easy set; the training envs draw from it each
+    episode (as the evaluation envs of a shift do), every evaluation cohort's default envs stay
+    default; without it and without `--eval-colors` there is no palette at all."""
+    import dataclasses
+
+    from cibc_jax import carry
+    from cibc_jax.config import TrainConfig
+    cfg = TrainConfig(task="pendulum_swingup", train_colors="easy", eval_colors=("hard",))
+    assert cfg.env_kwargs()["colors"] == ("default", "hard", "easy") and "colors" not in cfg.env_kwargs(training=False)
+    assert TrainConfig(task="pendulum_swingup", train_colors="hard", eval_colors=("hard",)).palette_sets == ("hard",)
+    assert "colors" not in TrainConfig(task="pendulum_swingup").env_kwargs()
+
+    class Env:   # the ranges a palette ("default", "hard", "easy") gives
+        color_ranges = {"default": (0, 1), "hard": (1, 100), "easy": (101, 100)}
+    layout = carry.Layout(seeds=2, num_envs=3, eval_episodes=1, cohorts=2, eval_iterations=(0,), episode_steps=10,
+                          updates=1, init_steps=0, batch_size=2, seed_loop="map", eval_colors=("hard",),
+                          train_colors="easy")
+    sets = np.asarray(carry.color_sets(layout, Env())).reshape(2, -1, 2)
+    np.testing.assert_array_equal(sets[:, :3], [[(101, 100)] * 3] * 2)          # training: easy
+    np.testing.assert_array_equal(sets[:, 3:], [[(0, 1), (1, 100)] * 2] * 2)    # cohorts: default, hard
+    assert carry.color_sets(dataclasses.replace(layout, eval_colors=(), train_colors="none"), Env()) is None
+
+
 # ---------------------------------------------------------------------------- parity with dm_control
 
 def _rollout_states(task: str):

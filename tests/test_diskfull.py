@@ -48,31 +48,36 @@ def test_writing_says_what_where_and_the_room_left(monkeypatch, tmp_path):
             raise KeyError("x")
 
 
-# Run in its own process: a failed save keeps orbax's later reports filtered for the rest of it.
+# Run in its own process: it changes orbax's save and the process's hooks are what it checks.
 FAILED_SAVE = r"""
 import asyncio, errno, gc, logging, os, sys, threading
 import numpy as np
 import orbax.checkpoint as ocp
-from cibc_jax import checkpoints, diskfull
+from cibc_jax import checkpoints, diskfull, orbax_reports
 
 NO_SPACE = %r
 directory = sys.argv[1]
 tree = {"w": np.arange(6.0, dtype=np.float32)}
 checkpoints.save(directory, tree, 32, {"frames": 512}, keep=2)
+hooks = (sys.excepthook, threading.excepthook, sys.unraisablehook)
+levels = {n: logging.getLogger(n).level for n in ("absl", "orbax", "asyncio")}
 
-def orbax_error():   # an exception whose traceback runs through orbax's files, as its workers' do
-    namespace = {}
-    exec(compile("def fail():\n    raise ValueError(NO_SPACE)\n", "/site-packages/orbax/checkpoint/fake.py", "exec"),
-         {"NO_SPACE": NO_SPACE}, namespace)
+def in_orbax(source, where=os.path.join(orbax_reports.source_dirs()[0], "checkpoint", "fake.py")):
+    # a function whose code lives in orbax's package folder, as its workers' and loggers' do
+    namespace = {"NO_SPACE": NO_SPACE, "logging": logging}
+    exec(compile(source, where, "exec"), namespace)
+    return namespace["f"]
+
+def orbax_error():
     try:
-        namespace["fail"]()
+        in_orbax("def f():\n    raise ValueError(NO_SPACE)\n")()
     except ValueError as err:
         return err
 
 def full(self, path, *args, **kwargs):   # orbax's reports of the fault, then TensorStore's status
     os.makedirs(str(path) + ".orbax-checkpoint-tmp-1", exist_ok=True)
     open(os.path.join(str(path) + ".orbax-checkpoint-tmp-1", "d"), "w").write("partial")
-    logging.getLogger("absl").error("orbax: writing failed at length")
+    in_orbax("def f():\n    logging.getLogger('absl').error('orbax: writing failed at length')\n")()
     worker = threading.Thread(target=lambda: (_ for _ in ()).throw(orbax_error()))
     worker.start(); worker.join()
     def callback_into_a_closed_loop():   # as TensorStore's threads do, printing with PyErr_Print
@@ -84,6 +89,11 @@ def full(self, path, *args, **kwargs):   # orbax's reports of the fault, then Te
     callback = threading.Thread(target=callback_into_a_closed_loop)
     callback.start(); callback.join()
     print("another thread's output during the save", flush=True)
+    other = threading.Thread(target=lambda: logging.getLogger("absl").error("another absl user during the save"))
+    other.start(); other.join()
+    # a user's file whose path merely names orbax is not orbax's
+    in_orbax("def f():\n    logging.getLogger('absl').error('a user of orbax_stuff during the save')\n",
+             "/home/me/orbax_stuff/train.py")()
     raise orbax_error()
 ocp.StandardCheckpointer.save = full
 try:
@@ -91,26 +101,31 @@ try:
 except diskfull.WriteError as err:
     print("line:", err, flush=True)
 print("listing:", sorted(os.listdir(directory)), flush=True)
-# Later, orbax's background write reports the fault again: dropped.
-logging.getLogger("asyncio").error("Task exception was never retrieved", exc_info=orbax_error())
-# Anything else still reaches stderr.
+print("hooks back:", (sys.excepthook, threading.excepthook, sys.unraisablehook) == hooks and not orbax_reports.installed()
+      and {n: logging.getLogger(n).level for n in levels} == levels
+      and not any(logging.getLogger(n).filters for n in orbax_reports.FILTERED_LOGGERS), flush=True)
+# After the save nothing is filtered: an error whose traceback runs through orbax is said in full,
+# and so is anything else.
+sys.excepthook(type(orbax_error()), orbax_error(), orbax_error().__traceback__)
 threading.Thread(target=lambda: 1 / 0, name="unrelated").start()
 async def unrelated():
     raise KeyError("an unrelated task")
 loop = asyncio.new_event_loop()
 loop.set_exception_handler(None)
 task = loop.create_task(unrelated())
-loop.run_until_complete(asyncio.sleep(0.01))
+loop.run_until_complete(asyncio.sleep(0))
 del task
 gc.collect()
 logging.getLogger("asyncio").error("an unrelated asyncio error")
 """ % ORBAX_NO_SPACE
 
 
-def test_a_failed_save_leaves_no_partial_folder_and_quiets_orbax_alone(tmp_path):
+def test_a_failed_save_leaves_no_partial_folder_and_quiets_orbax_alone_while_it_runs(tmp_path):
     """A save that fills the disk: one line, the intact checkpoint and nothing else left; orbax's
-    own reports (absl, its threads, asyncio's later one) dropped; another thread's output, an
-    unrelated thread's exception and unrelated asyncio errors still reach the terminal."""
+    own reports during it (absl records of its files, its threads, a callback into a closed loop)
+    dropped; another thread's output and another absl user's error still reach the terminal. After
+    the save every hook, logger level and filter is as it was: an error from orbax's code, an
+    unrelated thread's exception and unrelated asyncio errors are said in full."""
     import subprocess
     import sys
     directory = str(tmp_path / "checkpoints")
@@ -119,10 +134,49 @@ def test_a_failed_save_leaves_no_partial_folder_and_quiets_orbax_alone(tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out, err = proc.stdout, proc.stderr
     assert "line: disk full writing a checkpoint in " in out and "(needs about 24 bytes" in out
-    assert "listing: ['iter_000000032']" in out
-    assert "another thread's output during the save" in out
-    assert "orbax" not in err and "No space left" not in err and "Event loop is closed" not in err, err
+    assert "listing: ['iter_000000032']" in out and "hooks back: True" in out
+    assert "another thread's output during the save" in out and "another absl user during the save" in err
+    assert "a user of orbax_stuff during the save" in err
+    assert "writing failed at length" not in err and "Event loop is closed" not in err, err
+    assert err.count("ValueError: RESOURCE_EXHAUSTED") == 1, err   # the one raised after the save, in full
     assert "ZeroDivisionError" in err and "KeyError: 'an unrelated task'" in err and "an unrelated asyncio error" in err
+
+
+# A real full disk: orbax's writes of many arrays fail part-way, leaving TensorStore operations in
+# flight whose completions call into orbax's closed event loop after the save has returned.
+REAL_FULL_DISK = r"""
+import os, sys, threading, gc, numpy as np
+from cibc_jax import checkpoints, diskfull, orbax_reports
+tree = {f"a{i}": np.random.default_rng(i).random(100_000).astype(np.float32) for i in range(100)}
+try:
+    checkpoints.save(sys.argv[1], tree, 32, {}, keep=2)
+except diskfull.WriteError as err:
+    print("line:", err, flush=True)
+print("hooks back:", sys.excepthook is sys.__excepthook__ and threading.excepthook is threading.__excepthook__
+      and not orbax_reports.installed(), flush=True)
+checkpoints.save(sys.argv[2], {"w": np.zeros(10, np.float32)}, 1, {}, keep=1)   # TensorStore works on meanwhile
+gc.collect()
+print("listing:", os.listdir(sys.argv[1]), flush=True)
+"""
+
+
+def test_a_real_full_disk_reports_once_and_nothing_later(tmp_path):
+    import subprocess
+    import sys
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("mounting a tmpfs needs root (CI runs as root)")
+    try:
+        proc = subprocess.run([sys.executable, "-c", REAL_FULL_DISK, str(disk / "checkpoints"), str(tmp_path / "other")],
+                              capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "line: disk full writing a checkpoint in " in proc.stdout and "hooks back: True" in proc.stdout
+    assert "listing: []" in proc.stdout
+    assert proc.stderr == "", proc.stderr[-3000:]
 
 
 def test_what_interrupted_saves_leave_resolves_to_the_newest_whole_copy(tmp_path):
@@ -231,11 +285,45 @@ def test_a_refused_overwrite_leaves_the_old_run_byte_identical(monkeypatch, tmp_
     (out / rd.CONFIG).write_text(json.dumps(TINY.to_dict()))
     (out / rd.METRICS).write_text('{"kind": "eval", "frames": 1024}\n')
 
-    def snapshot():
+    def snapshot():   # the run's files (its lock file is the directory's: taken before the build, never removed)
         return {os.path.relpath(os.path.join(here, f), out): hashlib.sha256(open(os.path.join(here, f), "rb").read())
-                .hexdigest() for here, _, files in os.walk(out) for f in files}
+                .hexdigest() for here, _, files in os.walk(out) for f in files if f != rd.LOCK}
     before = snapshot()
     monkeypatch.setattr(diskfull, "free_bytes", lambda path: 5_000_000)
     with pytest.raises(ConfigError, match="may need"):
         runner.train(TINY, str(out), overwrite=True, progress=False, say=lambda m: None)
     assert snapshot() == before
+
+
+def test_a_missing_file_elsewhere_is_not_a_vanished_run(tmp_path):
+    """A FileNotFoundError of some other path while writing into a run whose tb/ does not exist yet
+    is the error itself, not 'the directory is gone'."""
+    run = tmp_path / "run"
+    run.mkdir()
+    with pytest.raises(FileNotFoundError):
+        with diskfull.writing("TensorBoard events", str(run / "tb"), root=str(run)):
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory", "/usr/share/fonts/x.ttf")
+    import shutil
+    shutil.rmtree(run)
+    with pytest.raises(diskfull.WriteError, match="the directory is gone"):
+        with diskfull.writing("TensorBoard events", str(run / "tb"), root=str(run)):
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory", str(run / "tb" / "events"))
+
+
+def test_a_failure_inside_contained_leaves_other_loops_alone_and_propagates_as_it_is():
+    import asyncio
+    import weakref
+
+    from cibc_jax import orbax_reports
+
+    class Thing:
+        pass
+    dead = weakref.proxy(Thing())   # a dead proxy in the heap: isinstance on it raises
+    loop = asyncio.new_event_loop()
+    pending = loop.create_future()
+    loop.close()
+    with pytest.raises(KeyError, match="mine"):
+        with orbax_reports.contained():
+            raise KeyError("mine")
+    assert "call_soon_threadsafe" not in vars(loop) and not orbax_reports.installed()
+    assert pending is not None and dead is not None

@@ -112,6 +112,25 @@ def test_an_unreadable_newest_checkpoint_falls_back_to_the_previous_one(tmp_path
     assert len(err.splitlines()) < 3, err[-2000:]  # no TensorStore wall
 
 
+def test_a_second_damage_of_the_same_iteration_takes_a_free_quarantine_name(tmp_path):
+    """iter_3 damaged, set aside, saved again and damaged again: `iter_3.unreadable.2`, no OSError;
+    the unreadable ones go once every checkpoint kept is newer."""
+    run = rd.RunDir(str(tmp_path / "run"))
+    run.create()
+    for it in (1, 2):
+        run.save(tree(it), it, {"config": TINY.to_dict()}, keep=2)
+    for round_ in (1, 2):
+        run.save(tree(3), 3, {"config": TINY.to_dict()}, keep=2)
+        _corrupt(run.checkpoints()[-1][1], "garbage")
+        _, iteration = run.restore(tree(), TINY, warn=lambda m: None)
+        assert iteration == 2
+    names = sorted(os.listdir(run.checkpoint_dir))
+    assert names == ["iter_000000002", "iter_000000003.unreadable", "iter_000000003.unreadable.2"]
+    for it in (4, 5):
+        run.save(tree(it), it, {"config": TINY.to_dict()}, keep=2)
+    assert sorted(os.listdir(run.checkpoint_dir)) == ["iter_000000004", "iter_000000005"]
+
+
 @pytest.mark.parametrize("intact", [True, False])
 def test_a_corrupt_checkpoint_leaves_no_traceback_on_stderr_at_exit(tmp_path, intact):
     """In a process of its own, as the CLI runs: one line (the warning, or the error when no

@@ -191,14 +191,25 @@ def test_resume_equals_an_uninterrupted_run_and_evaluates_the_snapshot(full_run,
 
 
 def test_resume_after_a_kill_between_checkpoints_logs_nothing_twice(full_run, tmp_path):
+    """Killed after iteration 96's checkpoint, with later rows (and half a row) already written, the
+    final evaluation's row among them: the final save is what makes a run complete, so the run is
+    not complete; its resume says it redoes the end, and the rows it logs again replace the others."""
     out_full, full = full_run
     out = str(tmp_path / "killed")
     shutil.copytree(out_full, out)
-    # As if killed after iteration 96's checkpoint, with later rows (and half a row) already written.
+    for name in (rd.VIDEO, rd.TRANSFER):
+        os.remove(os.path.join(out, name))
     shutil.rmtree(os.path.join(out, rd.CHECKPOINTS, "iter_000000128"))
     with open(os.path.join(out, rd.METRICS), "a") as f:
         f.write('{"kind": "train", "iterat')
-    resumed = runner.train(TINY, out, resume=True, progress=False, say=lambda _: None)
+    assert not runner.is_complete(TINY, out) and runner.is_complete(TINY, out_full)
+    said = []
+    resumed = runner.train(TINY, out, resume=True, progress=False, say=said.append)
+    assert [m for m in said if "its final checkpoint is missing" in m] == [
+        f"note: {out} logged its final evaluation but its final checkpoint is missing (a kill or a full disk during "
+        f"the last save): redoing the end from frame 1536; the rows logged since are logged again (the earlier "
+        f"ones move to {rd.DROPPED})"]
+    assert runner.is_complete(TINY, out) and all(os.path.getsize(os.path.join(out, n)) > 0 for n in (rd.VIDEO, rd.TRANSFER))
     rows = rd.read_rows(out)
     assert as_logged(rows) == as_logged(full.rows)
     assert len({(r["kind"], r["frames"]) for r in rows}) == len(rows)  # no row twice
@@ -207,6 +218,58 @@ def test_resume_after_a_kill_between_checkpoints_logs_nothing_twice(full_run, tm
     # iteration 96) and the cut line.
     assert len(dropped) == sum(r["logged_at"] > 96 for r in full.rows) + 1 >= 4
     assert resumed.complete
+
+
+def _files(path):
+    return {os.path.relpath(os.path.join(here, f), path): open(os.path.join(here, f), "rb").read()
+            for here, _, files in os.walk(path) for f in files if f != rd.LOCK}
+
+
+def test_overwrite_keeps_the_old_run_aside_until_the_new_runs_first_checkpoint(full_run, tmp_path, monkeypatch):
+    """`--overwrite` of a run of ours: set aside in one rename once every check has passed, removed at
+    the new run's first whole checkpoint. A run that ends before it (here its first save fails) puts
+    the old run back, byte for byte, in one line."""
+    out_full, _ = full_run
+    out = str(tmp_path / "replaced")
+    shutil.copytree(out_full, out)
+    before = _files(out)
+    aside = os.path.abspath(out) + rd.ASIDE
+    real_save = rd.RunDir.save
+
+    def failing_save(self, *args, **kwargs):
+        marked = _files(aside)
+        assert marked.pop(".overwritten-by") and marked == before   # the old run, whole, aside, with its mark
+        raise RuntimeError("the first save fails")
+    monkeypatch.setattr(rd.RunDir, "save", failing_save)
+    said = []
+    with pytest.raises(RuntimeError, match="the first save fails"):
+        runner.train(TINY, out, overwrite=True, progress=False, stop_after_iterations=32, say=said.append)
+    assert _files(out) == before and not os.path.exists(aside)
+    assert said[-1] == f"note: this run ended before its first checkpoint; the run it was to replace is back in {out}"
+    monkeypatch.setattr(rd.RunDir, "save", real_save)
+    seen = []
+
+    def watching_save(self, *args, **kwargs):
+        seen.append(os.path.isdir(aside))
+        return real_save(self, *args, **kwargs)
+    monkeypatch.setattr(rd.RunDir, "save", watching_save)
+    result = runner.train(TINY, out, overwrite=True, progress=False, stop_after_iterations=32, say=said.append)
+    assert seen == [True] and not os.path.exists(aside) and result.checkpoint.endswith("iter_000000032")
+    assert [it for it, _ in rd.RunDir(out).checkpoints()] == [32]
+    assert {r["logged_at"] for r in rd.read_rows(out)} <= set(range(33)) and not os.path.exists(os.path.join(out, rd.DROPPED))
+    assert any(m == f"note: the run in {out} is set aside as {aside} until this run's first checkpoint" for m in said)
+
+
+def test_a_run_directory_deleted_while_the_run_goes_is_one_write_error(full_run, tmp_path):
+    out = str(tmp_path / "deleted")
+
+    def say(message):
+        if message.startswith("compiled in"):
+            shutil.rmtree(out)
+    with pytest.raises(runner.diskfull.WriteError) as err:
+        runner.train(TINY, out, progress=False, say=say, tensorboard=False)
+    assert err.value.gone and "the directory is gone (deleted, moved or unmounted)" in str(err.value)
+    assert not os.path.exists(out)
 
 
 def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):

@@ -78,7 +78,8 @@ def test_a_signal_before_the_first_chunk_stops_within_5_seconds_in_one_line(sig,
         lines.append(line)
         if line.startswith(phase):
             break
-    time.sleep(1.0)   # well inside the build or the compile (seconds to tens of seconds on a CPU)
+    # The phase's line is said once its stop handling is in place: a signal right after it lands in the
+    # build or the compile (seconds to tens of seconds on a CPU), with no sleep to wait for a state.
     sent = time.perf_counter()
     proc.send_signal(getattr(signal, sig))
     first = proc.stderr.readline()
