@@ -52,8 +52,9 @@ def y_limits(low: float, high: float, span: float = MIN_Y_SPAN, bounds=RETURN_RA
     return low, high
 
 
-PROBE_LINES = {"style_sensitivity": ("style sensitivity", "-"), "content_r2_default": ("content R², default", "--"),
-               "content_r2_shifted": ("content R², shifted", ":"), "style_r2": ("style R²", "-.")}
+PROBE_LINES = {"style_sensitivity": ("style sensitivity", "-"), "denoising_factor": ("denoising factor", (0, (5, 1))),
+               "content_r2_default": ("content R², default", "--"), "content_r2_shifted": ("content R², shifted", ":"),
+               "style_r2": ("style R²", "-.")}
 
 
 def probe_panel(ax, run: str) -> bool:

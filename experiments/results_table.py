@@ -149,14 +149,16 @@ def variant_of(cfg: dict) -> str:
     agent = cfg.get("agent", {})
     base = agent.get("name", "sac")
     cibc = cfg["cibc"] if "cibc" in cfg else agent
+    colours = cfg.get("train_colors", "none")
+    trained_in = "" if colours in (None, "none") else f", trained in {colours} colours"
     if cibc is None:
-        return "sac base" if base == "sac" else base
+        return ("sac base" if base == "sac" else base) + trained_in
     style, content = cibc.get("style", True), cibc.get("content", True)
     if base == "sac":
         return {(True, True): "full", (False, True): "no-style", (True, False): "no-content",
-                (False, False): "sac base"}[(style, content)]
+                (False, False): "sac base"}[(style, content)] + trained_in
     return base + "+cibc" + {(True, True): "", (False, True): " no-style", (True, False): " no-content"}[
-        (style, content)]
+        (style, content)] + trained_in
 
 
 def setting_of(cfg: dict, commit: str | None = None) -> str:
@@ -258,39 +260,97 @@ def shift_table(records: list[Record]) -> list[str]:
     return lines
 
 
-PROBE_COLUMNS = ("style_sensitivity", "content_r2_default", "content_r2_shifted", "style_r2")
+PROBE_FIGURES = ("style_sensitivity", "denoising_factor", "content_r2_default", "content_r2_shifted", "style_r2")
+PROBE_LAYERS = ("pixels", "conv", "representation", "action", "q")
+HEADS_INPUT = "representation"   # G_f's output: what the critics' heads read (the control's layer)
 
 
-def probe_records(records: list[Record]) -> list[tuple[Record, dict]]:
-    """(record, probe JSON) for every probe_<frames>.json (cibc_jax.probe) in the records' directories."""
+def probe_records(records: list[Record]) -> tuple[list[tuple[Record, dict]], list[str]]:
+    """(record, probe JSON) for every probe_<frames>.json of the probe's current form (it names its
+    code's commit) in the records' directories; and the paths of older ones (other definitions)."""
     import glob
-    out = []
+    out, older = [], []
     for r in records:
         for path in sorted(glob.glob(os.path.join(r.path, "probe_*.json"))):
             probe = read_json(path)
-            if probe.get("summary"):
+            if probe.get("probe_commit") is not None and "trained_minus_initial" in probe.get("summary", {}):
                 out.append((r, probe))
-    return out
+            elif probe.get("summary"):
+                older.append(path)
+    return out, older
 
 
-def probe_table(records: list[Record]) -> list[str]:
-    """Each probe's figures (trained and untrained encoder), mean ± 95% interval over seeds."""
-    found = probe_records(records)
+def probe_cell(m: dict) -> str:
+    if m is None or m.get("mean") is None or not np.isfinite(m["mean"]):
+        return "—"
+    return f"{m['mean']:.3g} [{m['lo']:.3g}, {m['hi']:.3g}]"
+
+
+def _label(r: Record, probe: dict) -> str:
+    return f"{column_title(r.variant)}, {probe['frames'] // 1000}k"
+
+
+def control_lines(found: list[tuple[Record, dict]], root: str) -> list[str]:
+    """The positive control first: a run trained in shifted colours against the same agent trained in
+    the default ones, on common states: the style sensitivity at the heads' input must fall, the
+    paired interval excluding 0, or the probe is blind."""
+    lines = []
+    by_path = {os.path.abspath(r.path): (r, p) for r, p in found}
+    for r, probe in found:
+        if "trained in" not in r.variant:
+            continue
+        for other, diff in probe.get("paired", {}).items():
+            mate = by_path.get(os.path.abspath(other))
+            base = r.variant.split(", trained in")[0]
+            if not mate or mate[0].variant != base or mate[1]["frames"] != probe["frames"]:
+                continue
+            d = diff[HEADS_INPUT]["style_sensitivity"]
+            sees = d["hi"] < 0
+            lines += [f"**Positive control ({r.task}, {probe['frames'] // 1000}k frames, {probe['pooled']['states']} common "
+                      f"states): {column_title(r.variant)} minus {column_title(base)}, style sensitivity at the heads' "
+                      f"input (G_f): {probe_cell(d)}.** " + (
+                          "The interval excludes 0: the probe sees the reduction that training in shifted colours makes."
+                          if sees else "**The interval does not exclude 0: the probe does not see the reduction that "
+                          "training in shifted colours should make, so its other readings below cannot bear a claim.**"),
+                      ""]
+    return lines
+
+
+def probe_table(records: list[Record], root: str = "results") -> list[str]:
+    """Each probe: per layer, the trained encoders, the run's initial ones and their difference paired
+    by seed (mean [95% bootstrap over seeds and settings]); then each pair of runs on common states."""
+    found, older = probe_records(records)
     if not found:
-        return ["No probe yet."]
-    lines = ["| task | scale | setting | variant | frames | encoder | style sensitivity | content R² (default) | "
-             "content R² (shifted) | style R² | n |", "|---" * 11 + "|"]
+        return ["No probe of the current form yet."]
+    lines = control_lines(found, root)
+    lines += ["| task | scale | setting | run | layer | encoder | " + " | ".join(PROBE_FIGURES).replace("_", " ")
+              + " | n |", "|---" * (7 + len(PROBE_FIGURES)) + "|"]
     order = sorted(found, key=lambda rp: (rp[0].task, not rp[0].cpu, rp[0].setting, rp[1]["frames"], rp[0].variant))
     for r, probe in order:
-        for kind in ("trained", "untrained"):
-            figures = probe["summary"].get(kind)
-            if not figures:
-                continue
-            cells = [f"{figures[m]['mean']:.3g} ± {figures[m]['ci95']:.2g}" if figures[m]["n"] > 1
-                     else f"{figures[m]['mean']:.3g}" for m in PROBE_COLUMNS]
-            n = figures[PROBE_COLUMNS[0]]["n"]
-            lines.append(f"| {r.task} | {'CPU' if r.cpu else 'GPU'} | {r.setting} | {column_title(r.variant)} | "
-                         f"{probe['frames'] // 1000}k | {kind} | " + " | ".join(cells) + f" | {n} |")
+        for layer in PROBE_LAYERS:
+            for kind, name in (("trained", "trained"), ("initial", "initial"), ("trained_minus_initial", "trained − initial")):
+                figures = probe["summary"].get(kind, {}).get(layer)
+                if not figures:
+                    continue
+                n = figures[PROBE_FIGURES[0]]["n"]
+                lines.append(f"| {r.task} | {'CPU' if r.cpu else 'GPU'} | {r.setting} | {_label(r, probe)} | {layer} | "
+                             f"{name} | " + " | ".join(probe_cell(figures.get(f)) for f in PROBE_FIGURES) +
+                             f" | {n if not isinstance(n, list) else n[0]} |")
+    pairs = [(r, probe, other, diff) for r, probe in order for other, diff in sorted(probe.get("paired", {}).items())]
+    if pairs:
+        names = {os.path.abspath(r.path): _label(r, p) for r, p in found}
+        lines += ["", "Runs against each other on their common states (trained encoders; seeds of each run drawn "
+                      "apart, settings together):", "",
+                  "| task | run | minus | layer | " + " | ".join(PROBE_FIGURES).replace("_", " ") + " |",
+                  "|---" * (4 + len(PROBE_FIGURES)) + "|"]
+        for r, probe, other, diff in pairs:
+            for layer in ("conv", "representation", "action", "q"):
+                if layer in diff:
+                    lines.append(f"| {r.task} | {_label(r, probe)} | {names.get(os.path.abspath(other), other)} | {layer} | "
+                                 + " | ".join(probe_cell(diff[layer].get(f)) for f in PROBE_FIGURES) + " |")
+    if older:
+        lines += ["", "Not shown: probes of an earlier form (other targets, folds and layers; no record of their "
+                      "code): " + ", ".join(os.path.relpath(p, root) for p in older) + "."]
     return lines
 
 
@@ -416,14 +476,16 @@ def build(root: str, out: str, plots: str | None) -> str:
     lines += shift_table(gpu)
     lines += [""]
     lines += ["## Style bias of the encoder", "",
-              "`python -m cibc_jax.probe` on a run's checkpoint (DESIGN.md, 'The style-bias probe'): the trained "
-              "encoder and a freshly initialised one of the same agent on the same states. Style sensitivity: "
-              "the squared feature distance a DMC-GB colour change causes over the one a change of state causes "
-              "(0: style ignored). Content R²: ridge from features to the physics state, fitted on some "
-              "episodes in default colours, on held-out episodes in default and in shifted colours (0: no better "
-              "than the mean; far below 0: the fit does not carry over). Style R²: ridge to the setting's "
-              "colours, on held-out settings. Mean ± Student-t 95% interval over seeds, n = seeds.", ""]
-    lines += probe_table(records)
+              "`python -m cibc_jax.probe RUN [RUN ...]` on the runs' checkpoints (DESIGN.md, 'The style-bias "
+              "probe', says what each figure can and cannot show): every layer of the trained encoders and of the "
+              "run's own initial (frame-0) encoders, all on one pooled set of states from the runs' policies. "
+              "Style sensitivity: the squared distance a DMC-GB colour change moves a layer over the one a change "
+              "of state does (0: style ignored); denoising factor (Luo et al. 2025): (d− − d+)/(d− + d+) of the "
+              "same distances unsquared (1: style ignored, 0: as far as a new state). Content R²: ridge to the "
+              "physics state on held-out episodes in default and shifted colours; style R²: ridge to the "
+              "setting's colours on held-out settings (folds by episode and by setting; R² at the conv and "
+              "representation layers only). Mean [95% bootstrap interval over seeds and colour settings].", ""]
+    lines += probe_table(records, root)
     lines += [""]
     lines += ["## CPU-scale learning check", "",
               "A small set-up trained on a CPU to show that the loop learns at all (reward, termination and "

@@ -164,23 +164,39 @@ def test_dreamerv2_is_read_by_interpolation_and_figure3_has_the_planet_six(tmp_p
     assert f"110 ± {half:.0f} (n=3)" in figure3
 
 
-def test_style_bias_section_lists_each_probe_with_the_untrained_encoder(tmp_path):
+def test_style_bias_section_puts_the_control_first_and_lists_each_layer_and_pair(tmp_path):
+    """The probe's records (per layer: trained, initial, paired difference; runs against each other):
+    a control pair (the base trained in shifted colours against the base) comes first and says
+    whether the probe sees it; an older record's form is named, not tabled."""
     root = tmp_path / "results"
-    full, base = root / "cpu" / "cartpole_balance" / "full", root / "cpu" / "cartpole_balance" / "base"
-    _record(str(full), "cartpole_balance", {60_000: [400.0, 420.0]})
+    cpu = root / "cpu" / "cartpole_balance"
+    base, easy = cpu / "base", cpu / "base_easy"
     _record(str(base), "cartpole_balance", {60_000: [380.0, 390.0]}, style=False, content=False)
+    _record(str(easy), "cartpole_balance", {60_000: [300.0, 310.0]}, style=False, content=False)
+    config = json.loads((easy / "config.json").read_text())
+    (easy / "config.json").write_text(json.dumps({**config, "train_colors": "easy"}))
 
-    def probe(path, frames, sensitivity):
-        figures = {m: {"mean": sensitivity if m == "style_sensitivity" else 0.5, "ci95": 0.1, "n": 3}
-                   for m in results_table.PROBE_COLUMNS}
-        (path / f"probe_{frames}.json").write_text(json.dumps(
-            {"frames": frames, "summary": {"trained": figures, "untrained": {**figures, "style_sensitivity": {
-                "mean": 9.0, "ci95": 1.0, "n": 3}}}}))
-    probe(full, 60000, 1.25)
-    probe(base, 60000, 2.5)
+    def figures(value):
+        return {f: {"mean": value, "lo": value - 0.1, "hi": value + 0.1, "n": 3} for f in results_table.PROBE_FIGURES}
+
+    def probe(path, sensitivity, other, difference):
+        layers = {layer: figures(sensitivity) for layer in results_table.PROBE_LAYERS}
+        (path / "probe_60000.json").write_text(json.dumps(
+            {"frames": 60000, "probe_commit": "abc1234", "pooled": {"states": 1024},
+             "summary": {"trained": layers, "initial": {layer: figures(1.0) for layer in layers},
+                         "trained_minus_initial": {layer: figures(sensitivity - 1.0) for layer in layers}},
+             "paired": {str(other): {layer: figures(difference) for layer in ("conv", "representation", "action", "q")}}}))
+    probe(base, 0.3, easy, 0.2)
+    probe(easy, 0.1, base, -0.2)
+    (base / "probe_20000.json").write_text(json.dumps({"frames": 20000, "summary": {"trained": {}}}))
     text = results_table.build(str(root), str(tmp_path / "RESULTS.md"), None)
     section = text[text.index("## Style bias of the encoder"):text.index("## CPU-scale")]
-    rows = [line for line in section.splitlines() if line.startswith("| cartpole_balance")]
-    assert len(rows) == 4 and all("| CPU |" in r and "| 60k |" in r for r in rows)
-    assert any("| trained | 1.25 ± 0.1 |" in r for r in rows) and any("| trained | 2.5 ± 0.1 |" in r for r in rows)
-    assert sum("| untrained | 9 ± 1 |" in r for r in rows) == 2
+    body = section.split("|", 1)[0]
+    assert "Positive control" in body and "-0.2 [-0.3, -0.1]" in body and "The interval excludes 0" in body
+    rows = [line for line in section.splitlines() if line.startswith("| cartpole_balance | CPU")]
+    assert len(rows) == 2 * 5 * 3   # two runs x five layers x (trained, initial, paired difference)
+    assert any("| representation | trained | 0.1 [0, 0.2] |" in r for r in rows)
+    pairs = [line for line in section.splitlines() if line.startswith("| cartpole_balance | ") and "minus" not in line
+             and line.count("|") == 4 + len(results_table.PROBE_FIGURES) + 1]
+    assert len(pairs) == 2 * 4
+    assert "Not shown: probes of an earlier form" in section and "base/probe_20000.json" in section

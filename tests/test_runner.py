@@ -660,17 +660,34 @@ def test_evaluate_on_a_read_only_run_is_one_line_and_out_writes_elsewhere(full_r
 
 
 def test_probe_reads_a_checkpoint_and_writes_its_record(full_run, colour_run, tmp_path, capsys):
-    """`python -m cibc_jax.probe RUN` on the tiny run's newest checkpoint: the trained and the untrained
-    encoder's figures per seed, the summary, a table. (Its time: docs/BENCHMARKS.md.)"""
+    """`python -m cibc_jax.probe RUN` on the tiny run's newest checkpoint: its trained and its initial
+    encoders (the run's own frame-0 agents) at every layer, the summary with intervals, the commit
+    of the probe's code, a table; two runs on their pooled states, each with its difference from the
+    other. (Its time: docs/BENCHMARKS.md.)"""
     from cibc_jax import probe
-    from cibc_jax.probe_stats import METRICS
     out, _ = full_run
+    colour, _ = colour_run
     # The colour run's probe settings (its programs are in the compilation cache by now).
     assert probe.main([out, "--states", "16", "--episodes", "8", "--settings", "4", "--out", str(tmp_path)]) == 0
     record = json.loads((tmp_path / "probe_2048.json").read_text())
     assert record["frames"] == 2048 and record["agent"] == "sac" and record["cibc"] == {"style": True, "content": True}
-    for kind in ("trained", "untrained"):
-        assert len(record["per_seed"][kind]) == TINY.seeds and set(record["summary"][kind]) == set(METRICS)
+    assert record["states_from"] == [out] and record["probe_commit"] and record["pooled"]["states"] == 2 * 8 * 2
+    layers = {"pixels", "conv", "representation", "action", "q"}
+    for kind in ("trained", "initial", "trained_minus_initial"):
+        assert set(record["summary"][kind]) == layers
+    for kind in ("trained", "initial"):
+        assert len(record["per_seed"][kind]) == TINY.seeds and set(record["per_seed"][kind][0]) == layers
+    # The initial encoders are the run's own first agents (what evaluation 0 ran).
+    source = probe.load_source(out, None, lambda m: None)
+    first, _, _ = _fresh_carry(TINY, make_agent(TINY))
+    chex.assert_trees_all_equal(jax.device_get(source["initial"]), jax.device_get(first.agents))
     text = capsys.readouterr().out
-    assert "style sensitivity" in text and "untrained" in text and "wrote" in text
+    assert "style sensitivity" in text and "trained - initial" in text and "wrote" in text
     assert probe.main([out, "--checkpoint", "999"]) == 2 and "no checkpoint at 999 frames" in capsys.readouterr().err
+    # Two runs: one pooled set of states, each run's record with its difference from the other.
+    both = tmp_path / "both"
+    assert probe.main([out, colour, "--states", "16", "--episodes", "8", "--settings", "4", "--out", str(both)]) == 0
+    names = sorted(os.listdir(both))
+    assert names == ["probe_2048_1_run.json", "probe_2048_2_run.json"]
+    pair = [json.loads((both / n).read_text()) for n in names]
+    assert all(p["pooled"]["states"] == 2 * 2 * 8 * 2 and len(p["paired"]) == 1 for p in pair)

@@ -134,6 +134,10 @@ class CIBC:
         """The base's encoder features (the optional protocol method `policy_features`)."""
         return self.base.policy_features(policy, obs)
 
+    def probe_layers(self, state: CIBCState, obs) -> dict:
+        """The base's layers (the optional protocol method `probe_layers`): CIBC acts on its G_f."""
+        return self.base.probe_layers(state.base, obs)
+
     def update(self, state: CIBCState, batch: dict, key):
         return self.update_at(state, batch, key, None)
 

@@ -154,6 +154,21 @@ class CURL:
         return m.encoder.apply({"params": {"convs": policy.convs}}, obs,
                                method=CURLEncoder.conv_features).astype(jnp.float32)
 
+    def probe_layers(self, state: CURLState, obs) -> dict:
+        """The layers the style-bias probe reads of the centre crop of uint8 `obs`, float32 (B, D)
+        each: the critic's conv features (what acting reads), its projection (G_f: convs, Linear,
+        LayerNorm; what the Q heads and CURL's contrastive loss read), the mean action and both Q."""
+        m = self.modules(state.action_size)
+        obs = center_crop(obs, self.config.image_size)
+        encoder = state.critic["encoder"]
+        conv = m.encoder.apply({"params": {"convs": encoder["convs"]}}, obs, method=CURLEncoder.conv_features)
+        projection = m.encoder.apply({"params": encoder}, obs)
+        mean, _ = m.actor.apply({"params": state.actor}, conv)
+        action = jnp.tanh(mean)
+        q1, q2 = m.q.apply({"params": state.critic["q"]}, projection, action)
+        return {name: x.astype(jnp.float32) for name, x in
+                (("conv", conv), ("representation", projection), ("action", action), ("q", jnp.stack([q1, q2], -1)))}
+
     def act(self, policy: CURLPolicy, obs, key, deterministic: bool = False):
         m = self.modules(policy.action_size)
         obs = center_crop(obs, self.config.image_size)

@@ -141,6 +141,17 @@ class DrQV2:
         m = self.modules(policy.action_size)
         return m.encoder.apply({"params": policy.encoder}, obs).astype(jnp.float32)
 
+    def probe_layers(self, state: DrQV2State, obs) -> dict:
+        """The layers the style-bias probe reads of uint8 `obs`, float32 (B, D) each: the encoder's conv
+        features, the critic's trunk (G_f: what the Q heads read), the policy's mean action and both Q."""
+        m = self.modules(state.action_size)
+        conv = m.encoder.apply({"params": state.encoder}, obs)
+        trunk = m.critic.apply({"params": {"trunk": state.critic["trunk"]}}, conv, method=DrQCritic.features)
+        action = m.actor.apply({"params": state.actor}, conv)
+        q1, q2 = m.critic.apply({"params": state.critic}, conv, action)
+        return {name: x.astype(jnp.float32) for name, x in
+                (("conv", conv), ("representation", trunk), ("action", action), ("q", jnp.stack([q1, q2], -1)))}
+
     def act(self, policy: DrQV2Policy, obs, key, deterministic: bool = False):
         m = self.modules(policy.action_size)
         mean = m.actor.apply({"params": policy.actor}, m.encoder.apply({"params": policy.encoder}, obs))

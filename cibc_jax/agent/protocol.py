@@ -70,10 +70,12 @@ class Agent(Protocol):
         e.g. a schedule counter that must stay unbatched so `lax.cond`s stay conds)."""
 
 
-# Optional: `policy_features(policy, obs) -> (..., D) float32`, the encoder's features of uint8
-# observations that the agent's heads read (what `cibc_jax.probe` measures). Not `features`: base
-# agents already have `features(encoder_params, images)`, G_f on float images, which CIBC calls.
-OPTIONAL_NAMES = ("policy_features", "pictures")
+# Optional: `policy_features(policy, obs) -> (..., D) float32`, the encoder's conv features of uint8
+# observations that acting reads. Not `features`: base agents already have `features(encoder_params,
+# images)`, G_f on float images, which CIBC calls. `probe_layers(state, obs) -> {"conv", "representation",
+# "action", "q"}`, float32 (B, D) each: what `cibc_jax.probe` measures (the conv features, G_f's output,
+# the policy's mean action and the critics' Q of it).
+OPTIONAL_NAMES = ("policy_features", "probe_layers", "pictures")
 
 PROTOCOL_NAMES = ("config", "batch_spec", "update_block", "init", "policy_params", "act", "update",
                   "update_many", "shared_axes")

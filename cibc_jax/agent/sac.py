@@ -174,6 +174,20 @@ class SAC:
         m, _ = self.parts(policy.action_size)
         return m.convs.apply({"params": policy.encoder}, obs).astype(jnp.float32)
 
+    def probe_layers(self, state: SACState, obs) -> dict:
+        """The layers the style-bias probe reads of uint8 `obs` (B, H, W, C), float32 (B, D) each: the
+        conv features (what the actor reads), G_f's output (what the critic's Q heads read, and
+        CIBC's losses act on), the policy's mean action and both Q of it."""
+        m, _ = self.parts(state.action_size)
+        conv = m.convs.apply({"params": conv_params(state.critic["encoder"])}, obs)
+        representation = m.encoder.apply({"params": state.critic["encoder"]}, obs)
+        mean, _ = m.actor.apply({"params": state.actor}, conv)
+        action = jnp.tanh(mean)
+        q1, q2 = m.critic.apply({"params": state.critic["q"]}, representation, action)
+        return {name: x.astype(jnp.float32) for name, x in
+                (("conv", conv), ("representation", representation), ("action", action),
+                 ("q", jnp.stack([q1, q2], -1)))}
+
     def act(self, policy: SACPolicy, obs, key, deterministic: bool = False):
         m, _ = self.parts(policy.action_size)
         conv_features = m.convs.apply({"params": policy.encoder}, obs)
