@@ -46,7 +46,7 @@ test-fast: $(STAMP)
 # segfaults compiling its forced 4-device program, so under 3.12 the module is skipped.
 test-sharding-py311:
 	$(MAKE) setup VENV=.venv311 PYTHON=python3.11
-	MUJOCO_GL=osmesa .venv311/bin/python -m pytest -q tests/test_sharding.py
+	MUJOCO_GL=osmesa .venv311/bin/python -m pytest -q tests/program/test_sharding.py
 
 train: $(STAMP)
 	$(PY) -m cibc_jax.train --task $(TASK) $(ARGS)

@@ -37,14 +37,14 @@ import numpy as np
 
 from cibc_jax import _startup  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 
-from cibc_jax.probe_measure import content_pairs, encoder_record, layers_for, paired, per_seed_figures, pixel_record, summarise
-from cibc_jax.probe_states import ProbeSettings, pool, prober_for, probe_env_kwargs  # noqa: F401 (re-exported)
-from cibc_jax.probe_stats import FIGURES, figures_of
+from cibc_jax.probing.measure import measure, paired, per_seed_figures, summarise
+from cibc_jax.probing.states import ProbeSettings, probe_env_kwargs  # noqa: F401 (re-exported)
+from cibc_jax.probing.stats import FIGURES
+from cibc_jax.probing.training import TrainingProbe  # noqa: F401 (re-exported)
 
 LABELS = {"style_sensitivity": "style sensitivity", "denoising_factor": "denoising factor",
           "content_r2_default": "content R² (default colours)", "content_r2_shifted": "content R² (shifted)",
           "style_r2": "style R² (held-out settings)"}
-ROW_LAYER = "representation"   # the layer a training run's probe rows report
 
 
 def code_commit() -> str | None:
@@ -62,73 +62,6 @@ def code_commit() -> str | None:
         return None
 
 
-def _unstack(agent, states, s: int):
-    """Seed s's agent state of `states` stacked by seed (shared leaves, e.g. a step counter, as they are)."""
-    from cibc_jax import seeds
-    return seeds.seed_at(states, agent.shared_axes(states), s)
-
-
-def measure(sources: list[dict], settings: ProbeSettings) -> tuple[dict, list[dict]]:
-    """Every source's encoders on one pooled set of states. A source is {"cfg", "agent", "agents"
-    (trained, stacked by seed), optionally "initial" (its frame-0 agents)}; returns (the pooled states'
-    description, per source {"trained": [record per seed], "initial": [...]})."""
-    from cibc_jax import loop
-    parts = []
-    for i, source in enumerate(sources):
-        prober = prober_for(source["cfg"], source["agent"], settings)
-        parts += prober.states(loop.policies(source["agent"], source["agents"], source["cfg"].seeds), source=i)
-    pooled = pool(parts, settings.seed)
-    prober = prober_for(sources[0]["cfg"], sources[0]["agent"], settings)
-    observations = prober.observations(pooled)
-    pairs = content_pairs(len(pooled["held"]), settings.seed)
-    pixels = pixel_record(observations, pooled["held"], pairs)
-    out = []
-    for source in sources:
-        layers = layers_for(source["agent"])
-        records = {}
-        for kind, stacked in (("trained", source["agents"]), ("initial", source.get("initial"))):
-            if stacked is not None:
-                records[kind] = [encoder_record(layers, _unstack(source["agent"], stacked, s), observations, pooled,
-                                                prober.colours,
-                                                pairs, pixels) for s in range(source["cfg"].seeds)]
-        out.append(records)
-    described = {"states": int(len(pooled["held"])), "held_out": int(pooled["held"].sum()),
-                 "target_columns": pooled["target_columns"], "episodes": int(len(np.unique(pooled["episode"])))}
-    return described, out
-
-
-class TrainingProbe:
-    """`--probe-every FRAMES` inside training: at the first evaluation point at or after each multiple
-    of FRAMES (frame 0 and the end included), the probe of the agents there (their own states), as a
-    row {"kind": "probe", ...} with each figure of the representation layer per seed. It reads the
-    carry and nothing else: no key, no state of the run changes (the rows are the same without it)."""
-
-    def __init__(self, cfg, agent, schedule, done_iterations=()):
-        self.cfg, self.agent, self.schedule = cfg, agent, schedule
-        self.done = set(done_iterations)
-        self.settings = ProbeSettings(cfg.probe_states, max(2, min(8, cfg.probe_states // 2)), cfg.probe_settings,
-                                      cfg.probe_colors, cfg.seed)
-        every = cfg.probe_every
-        points = schedule.eval_iterations
-        frames = [schedule.frames(i) for i in points]
-        self.due = {points[0], points[-1]} | {points[j] for j in range(len(points))
-                                               if j and frames[j] // every > frames[j - 1] // every}
-
-    def rows_at(self, iteration: int, carry) -> list[dict]:
-        """[the probe's row] where `iteration` is due and not yet probed, else []."""
-        if iteration not in self.due or iteration in self.done:
-            return []
-        started = time.perf_counter()
-        _, (records,) = measure([{"cfg": self.cfg, "agent": self.agent, "agents": carry.agents}], self.settings)
-        self.done.add(iteration)
-        row = {"kind": "probe", "iteration": int(iteration), "frames": int(self.schedule.frames(iteration)),
-               "logged_at": int(iteration), "seconds": time.perf_counter() - started}
-        values = [figures_of(r[ROW_LAYER]) for r in records["trained"]]
-        for name in FIGURES:
-            row[name] = [None if not np.isfinite(v[name]) else float(v[name]) for v in values]
-        return [row]
-
-
 # ------------------------------------------------------------------------------------ the command
 
 def load_source(run_path: str, frames: int | None, say) -> dict:
@@ -137,11 +70,12 @@ def load_source(run_path: str, frames: int | None, say) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from cibc_jax import carry, envs
-    from cibc_jax import run_dir as rd
+    from cibc_jax.program import carry
+    from cibc_jax import envs
+    from cibc_jax.run import run_dir as rd
     from cibc_jax.agent import make_agent
-    from cibc_jax.evaluate import restore_agents
-    from cibc_jax.schedule import make_schedule
+    from cibc_jax.run.restore import restore_agents
+    from cibc_jax.program.schedule import make_schedule
 
     run = rd.RunDir(run_path)
     for line in run.recover_when_idle():   # what a kill left (a save, an --overwrite), as a start would
@@ -175,7 +109,7 @@ def probe_runs(run_paths: list[str], frames: int | None = None, settings: ProbeS
                out: str | None = None, say=print) -> list[dict]:
     """Probe each run's checkpoint at `frames` (default: its newest intact one) on the runs' pooled
     states; write each run's probe_<frames>.json; returns their records."""
-    from cibc_jax import diskfull
+    from cibc_jax.run import diskfull
 
     sources = [load_source(p, frames, say) for p in run_paths]
     _check_comparable(sources)
@@ -241,7 +175,7 @@ def table(record: dict, layers=("pixels", "conv", "representation", "action", "q
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cibc_jax.cli import OneLineParser
+    from cibc_jax.command_line import OneLineParser
     from cibc_jax.envs.colors import NAMES
 
     d = ProbeSettings()
@@ -261,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from cibc_jax import diskfull, xla_flags
-    from cibc_jax import run_dir as rd
+    from cibc_jax.run import diskfull
+    from cibc_jax import xla_flags
+    from cibc_jax.run import run_dir as rd
     from cibc_jax.config import ConfigError
 
     xla_flags.apply_gpu_defaults()

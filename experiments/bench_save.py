@@ -31,18 +31,22 @@ README_TINY = ["--task", "walker_walk", "--agent", "drqv2", "--frames", "256", "
 def tiny_carry():
     import jax
 
-    from cibc_jax import cli, envs, runner, seeds
+    from cibc_jax import envs
+    from cibc_jax import train as cli
+    from cibc_jax.run import driver as runner
+    from cibc_jax.run import prepare
+    from cibc_jax.program import seeds
     from cibc_jax.agent import make_agent
     cfg = cli.config_from_flags(vars(cli.build_parser().parse_args(README_TINY)))
     agent = make_agent(cfg)
     env = envs.make(cfg.task, **cfg.env_kwargs())
-    layout = runner._layout(cfg, runner.make_schedule(cfg), env)
-    carry = runner.fresh_carry(cfg, agent, env, layout, seeds.resolve_devices("all", cfg.seeds))
+    layout = prepare.layout_of(cfg, prepare.make_schedule(cfg), env)
+    carry = prepare.fresh_carry(cfg, agent, env, layout, seeds.resolve_devices("all", cfg.seeds))
     return cfg, jax.tree.map(np.asarray, carry)
 
 
 def main(argv=None) -> int:
-    from cibc_jax import checkpoints
+    from cibc_jax.run import checkpoints
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dir", default=None, help="where to save (default: a temporary folder under the repository)")
     p.add_argument("--repeats", type=int, default=5)

@@ -50,7 +50,7 @@ def update_cycle(kind: str, agent, seeds_count: int, cycle: int):
     (not a captured constant)."""
     import jax
 
-    from cibc_jax import seeds
+    from cibc_jax.program import seeds
     step = seeds.update_seeds(kind, agent)
 
     def run(states, batches, key):
@@ -66,7 +66,8 @@ def main(argv=None):
     import jax
     import jax.numpy as jnp
 
-    from cibc_jax import agent, replay, seeds
+    from cibc_jax import agent
+    from cibc_jax.program import replay, seeds
 
     print(f"device: {timing.device_label()}; jax {jax.__version__}", flush=True)
     b, a = args.batch, 6

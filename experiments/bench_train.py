@@ -7,7 +7,7 @@ the in-loop evaluation's share, and XLA's cost analysis (which needs no GPU).
 A config `SxN[:loop[:conv[:layout]]]` is S seeds with N envs each (seed loop, encoder conv form and
 `conv_layout` optional), everything else the paper's protocol (batch 512,
 one update per agent step, 10 evaluation episodes every 10k frames). `time` compiles the
-chunk (`cibc_jax.loop.make_chunk`) for walker at 84x84, runs past the 1000 random warm-up
+chunk (`cibc_jax.program.loop.make_chunk`) for walker at 84x84, runs past the 1000 random warm-up
 steps, then times `--iterations` steady iterations; the breakdown times each stage alone as
 a jitted scan at the same shapes: act, env step (training envs alone, and with the
 evaluation envs), insert, sample, the updates. `cost` prints FLOPs and bytes accessed of
@@ -115,16 +115,19 @@ def time_rows(args, spec: str, breakdown: bool) -> list[dict]:
     import jax.numpy as jnp
     import numpy as np
 
-    from cibc_jax import envs, loop, runner
+    from cibc_jax import envs
+    from cibc_jax.program import loop
+    from cibc_jax.run import driver as runner
+    from cibc_jax.run import prepare
     from cibc_jax.agent import make_agent
-    from cibc_jax.schedule import make_schedule
+    from cibc_jax.program.schedule import make_schedule
 
     seeds, num_envs, seed_loop, conv, conv_layout = parse_spec(spec)
     cfg = make_config(args, seeds, num_envs, seed_loop, conv, conv_layout)
     schedule = make_schedule(cfg)
     env = envs.make(cfg.task, **cfg.env_kwargs())
     agent = make_agent(cfg)
-    layout = runner._layout(cfg, schedule, env)
+    layout = prepare.layout_of(cfg, schedule, env)
     name = f"{seeds}x{num_envs}:{cfg.seed_loop}:{conv}:{conv_layout}"
     print(f"[{name}] {seeds} seed(s) x {num_envs} envs, {layout.cohorts} eval cohort(s) x {cfg.eval_episodes} envs; "
           f"{float(schedule.updates_per_iteration):g} updates/iteration", flush=True)
@@ -194,8 +197,9 @@ def stage_functions(agent, env, layout, cfg, carry) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from cibc_jax import envs, loop, replay
-    from cibc_jax import seeds as seeds_lib
+    from cibc_jax import envs
+    from cibc_jax.program import loop, replay
+    from cibc_jax.program import seeds as seeds_lib
 
     s, num_envs = layout.seeds, layout.num_envs
     obs = carry.env_state.obs.reshape((s, layout.envs_per_seed) + env.observation_shape)[:, :num_envs]

@@ -31,7 +31,10 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from cibc_jax import envs, extend, loop, runner
+    from cibc_jax import envs
+    from cibc_jax.run import extend, driver as runner
+    from cibc_jax.run import prepare
+    from cibc_jax.program import loop
     from cibc_jax.agent import make_agent
     from cibc_jax.config import SACConfig, TrainConfig
 
@@ -43,7 +46,7 @@ def main(argv=None) -> int:
     cfg = TrainConfig(**fields)
     agent = make_agent(cfg)
     env = envs.make(cfg.task, **cfg.env_kwargs())
-    layout = runner._layout(cfg, runner.make_schedule(cfg), env)
+    layout = prepare.layout_of(cfg, prepare.make_schedule(cfg), env)
     shapes = extend.carry_shapes(agent, env, layout, cfg.replay_size, cfg.seed)
     chunk = loop.make_chunk(agent, env, layout)
     started = time.perf_counter()

@@ -119,7 +119,7 @@ MATCHED = ("task", "agent", "cibc branches", "seeds", "frames", "eval_colors")
 
 def _train_config(argv: list[str]):
     """The TrainConfig a `cibc_jax.train` command line starts (its per-agent defaults applied)."""
-    from cibc_jax import cli
+    from cibc_jax import train as cli
     return cli.config_from_flags(vars(cli.build_parser().parse_args(argv)))
 
 

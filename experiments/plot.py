@@ -8,8 +8,8 @@ import argparse
 import os
 import sys
 
-from cibc_jax import artefacts
-from cibc_jax import run_dir as rd
+from cibc_jax.run import artefacts
+from cibc_jax.run import run_dir as rd
 
 
 def main(argv=None) -> int:

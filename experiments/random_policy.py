@@ -27,7 +27,8 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from cibc_jax import artefacts, envs
+    from cibc_jax.run import artefacts
+    from cibc_jax import envs
 
     kwargs = dict(height=args.size, width=args.size)
     if args.action_repeat:

@@ -131,7 +131,7 @@ def published_dreamerv2(root: str) -> dict:
 def published_band(curve: dict) -> tuple:
     """(frames, mean, half-width) of a published curve ({frames: returns per seed}: DrQ-v2's, DreamerV2's),
     for `artefacts.plot_runs`'s bands."""
-    from cibc_jax.artefacts import mean_and_ci
+    from cibc_jax.run.artefacts import mean_and_ci
 
     frames = sorted(curve)
     width = max(len(curve[f]) for f in frames)
@@ -189,7 +189,7 @@ class Record:
 
 
 def find_records(root: str) -> list[Record]:
-    from cibc_jax import run_dir as rd
+    from cibc_jax.run import run_dir as rd
 
     records = []
     for here, dirs, files in sorted(os.walk(root)):
@@ -355,7 +355,7 @@ def probe_table(records: list[Record], root: str = "results") -> list[str]:
 
 
 def cell(values: np.ndarray) -> str:
-    from cibc_jax.artefacts import mean_and_ci
+    from cibc_jax.run.artefacts import mean_and_ci
 
     if values.size == 0:
         return "—"
@@ -435,7 +435,7 @@ def cpu_table(records: list[Record], root: str) -> list[str]:
 
 
 def build(root: str, out: str, plots: str | None) -> str:
-    from cibc_jax import artefacts
+    from cibc_jax.run import artefacts
 
     records = find_records(root)
     drqv2 = published_drqv2(root)

@@ -14,7 +14,7 @@ import argparse
 import json
 import sys
 
-from cibc_jax import run_dir as rd
+from cibc_jax.run import run_dir as rd
 
 
 def summarise(run: str) -> dict:

@@ -24,7 +24,8 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from cibc_jax import agent, seeds
+    from cibc_jax import agent
+    from cibc_jax.program import seeds
 
     s, b, obs_shape, a = args.seeds, args.batch, (args.size, args.size, 9), 6
     batches = dict(obs=jnp.zeros((s, b) + obs_shape, jnp.uint8), next_obs=jnp.zeros((s, b) + obs_shape, jnp.uint8),

@@ -25,7 +25,7 @@ def update_cost(agent_name: str, cibc: bool, layout: str, batch: int, dtype: str
     import jax.numpy as jnp
 
     from cibc_jax.agent import make_agent
-    from cibc_jax.defaults import defaults_for
+    from cibc_jax.config.defaults import defaults_for
     from cibc_jax.networks.tensor_cores import conv_channels, off_multiple
 
     cfg = defaults_for(agent_name, "walker_walk", cibc=cibc)

@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 import warnings
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # the helpers (tiny.py, paths.py, ...) for every folder
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # dm_control's reference renderer, headless
 warnings.filterwarnings("ignore", message=".*DISPLAY.*")
@@ -31,7 +34,7 @@ def cached_env(task: str, **overrides):
 # by default xdist orders them by their number of tests, which started test_runner (11 tests) last,
 # on one worker, while the other sat idle.
 LONGEST_FIRST = ("test_runner.py", "test_checkpoints.py", "test_parity.py", "test_agent.py", "test_env.py",
-                 "test_captured_constants.py", "test_curl.py", "test_drqv2.py", "test_cli.py", "test_seeds.py")
+                 "test_captured_constants.py", "test_curl.py", "test_drqv2.py", "test_train.py", "test_seeds.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,4 +1,4 @@
-"""Resume real runs past damaged checkpoints, case by case, in one process (tests/test_checkpoints.py).
+"""Resume real runs past damaged checkpoints, case by case, in one process (tests/run/test_checkpoints.py).
 
     python tests/corrupt_resume.py WORKDIR
 
@@ -25,8 +25,9 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from cibc_jax import cli, runner  # noqa: E402
-from cibc_jax import run_dir as rd  # noqa: E402
+from cibc_jax import train as cli  # noqa: E402
+from cibc_jax.run import driver as runner
+from cibc_jax.run import run_dir as rd  # noqa: E402
 from cibc_jax.config import SACConfig, TrainConfig  # noqa: E402
 from tiny import as_logged  # noqa: E402
 
@@ -92,13 +93,14 @@ def main(work: str) -> int:
                       "last_checkpoint": rd.RunDir(extended).checkpoints()[-1][0]}), flush=True)
     # A kill between the extension's config and its first checkpoint: the longer config beside the shorter
     # run's checkpoints. evaluate reads their agents; a resume extends again, to the same rows.
-    from cibc_jax import envs, evaluate
+    from cibc_jax import envs
+    from cibc_jax.run import restore
     from cibc_jax.agent import make_agent
     killed = os.path.join(work, "killed extension")
     shutil.copytree(fresh, killed)
     rd.RunDir(killed).write_config(LONGER)
     agent = make_agent(LONGER)
-    agents, at = evaluate.restore_agents(rd.RunDir(killed), LONGER, agent, envs.make(LONGER.task, **LONGER.env_kwargs()),
+    agents, at = restore.restore_agents(rd.RunDir(killed), LONGER, agent, envs.make(LONGER.task, **LONGER.env_kwargs()),
                                          say=lambda m: print(m, file=sys.stderr))
     print("== the extension killed after its config", file=sys.stderr, flush=True)
     again = runner.train(LONGER, killed, resume=True, progress=False, tensorboard=False)

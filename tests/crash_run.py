@@ -1,8 +1,8 @@
 """The file-system life of a run directory, killed (SIGKILL) at one step: the helper of
-tests/test_crash_windows.py. Its functions run in processes forked from a forkserver that has
+tests/run/test_crash_windows.py. Its functions run in processes forked from a forkserver that has
 imported orbax and jax once (`children()`), so each case costs a fork and its writes, not an import.
 
-Every step that changes the directory goes through `cibc_jax.durable` (renames, new folders,
+Every step that changes the directory goes through `cibc_jax.run.durable` (renames, new folders,
 removals, atomic writes), the metric rows' synced appends, or orbax's write of a checkpoint's
 arrays and our meta.json after it. `Steps` numbers those calls in order; a case names the call to
 kill at and how:
@@ -27,7 +27,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 def children():
     """A multiprocessing context whose processes fork from a server with orbax and jax imported."""
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["crash_run", "cibc_jax.run_dir", "cibc_jax.checkpoints", "orbax.checkpoint", "jax"])
+    ctx.set_forkserver_preload(["crash_run", "cibc_jax.run.run_dir", "cibc_jax.run.checkpoints", "orbax.checkpoint", "jax"])
     return ctx
 
 
@@ -68,7 +68,7 @@ class Steps:
         self.kill, self.mode, self.trace, self.names = kill, mode, trace, []
 
     def install(self) -> None:
-        from cibc_jax import checkpoint_files, durable, rows
+        from cibc_jax.run import checkpoint_files, durable, rows
         real = {name: getattr(durable, name) for name in ("replace", "make_dir", "remove_tree", "remove_file",
                                                           "write_atomic")}
         real_append, real_sums, real_dump = rows._append_synced, checkpoint_files.file_sums, json.dump
@@ -128,14 +128,14 @@ def _steps(kill, mode, trace) -> Steps:
 def save(run_path: str, tree_npz: str, shift: float, iteration: int, config: dict, keep: int,
          kill=None, mode="before", trace=None) -> None:
     """A checkpoint save of the run's tree (shifted by `shift`) as `iteration`."""
-    from cibc_jax import run_dir as rd
+    from cibc_jax.run import run_dir as rd
     _steps(kill, mode, trace)
     rd.RunDir(run_path).save(load_tree(tree_npz, shift), iteration, {"config": config, "shift": shift}, keep)
 
 
 def recover(run_path: str, kill=None, mode="before", trace=None) -> None:
-    """The start of any later run in the directory: the lock, then recovery (runner._train_under_lock)."""
-    from cibc_jax import run_dir as rd
+    """The start of any later run in the directory: the lock, then recovery (driver._train_under_lock)."""
+    from cibc_jax.run import run_dir as rd
     _steps(kill, mode, trace)
     run = rd.RunDir(run_path)
     run.lock()
@@ -148,7 +148,7 @@ def overwrite(run_path: str, tree_npz: str, shift: float, config: dict, rows: li
     """`train --out RUN --overwrite` as runner.train does it to the directory, up to the new run's
     first checkpoint: the lock and recovery, the old run set aside, the new config, the new rows,
     the first checkpoint (which removes the old run)."""
-    from cibc_jax import run_dir as rd
+    from cibc_jax.run import run_dir as rd
     from cibc_jax.config import TrainConfig
     _steps(kill, mode, trace)
     run = rd.RunDir(run_path)

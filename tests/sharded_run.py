@@ -10,7 +10,7 @@ import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("JAX_COMPILATION_CACHE_DIR", ".jax_cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-from cibc_jax import runner  # noqa: E402
+from cibc_jax.run import driver as runner  # noqa: E402
 from tiny import TINY  # noqa: E402
 
 assert len(jax.devices()) == 4, jax.devices()

@@ -4,7 +4,7 @@
 
 For each task and each `iterations` (line-search iterations = 2 x iterations, as the tasks'
 defaults 4/8, or `--ls` for all), one control step from dm_control's recorded states, against dm_control's own
-step (tests/test_parity.py's reference data); prints max |dqpos| and whether it is <= 1e-4.
+step (tests/envs/test_parity.py's reference data); prints max |dqpos| and whether it is <= 1e-4.
 """
 import argparse
 import os

@@ -2,7 +2,7 @@
 
 An agent is a small static object (a frozen dataclass) whose methods are pure, jittable
 functions of an explicit state pytree. The loop never looks inside that state: it batches it
-over seeds (`cibc_jax.seeds`), donates it to the compiled chunk and checkpoints it by name.
+over seeds (`cibc_jax.program.seeds`), donates it to the compiled chunk and checkpoints it by name.
 """
 from __future__ import annotations
 

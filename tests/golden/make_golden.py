@@ -14,7 +14,7 @@ sys.path.insert(0, os.path.dirname(here))
 
 import jax  # noqa: E402
 
-from cibc_jax import runner  # noqa: E402
+from cibc_jax.run import driver as runner  # noqa: E402
 from tiny import TINY, without_timings  # noqa: E402
 
 
