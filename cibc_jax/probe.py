@@ -47,19 +47,21 @@ LABELS = {"style_sensitivity": "style sensitivity", "denoising_factor": "denoisi
           "style_r2": "style R² (held-out settings)"}
 
 
-def code_commit() -> str | None:
-    """The commit of this package's code (`+dirty` where its files differ from it), or None outside git."""
+def code_commit() -> str:
+    """The commit of this package's code (`+dirty` where its files differ from it); outside git the one
+    `CIBC_CODE_COMMIT` or `SLOT_COMMIT` names (a copy of a commit's tree, as on a GPU slot), else
+    'unknown'."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         head = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                               timeout=10)
-        if head.returncode != 0:
-            return None
-        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--", here], capture_output=True,
-                               text=True, timeout=10).stdout.strip()
-        return head.stdout.strip() + ("+dirty" if dirty else "")
+        if head.returncode == 0:
+            dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--", here], capture_output=True,
+                                   text=True, timeout=10).stdout.strip()
+            return head.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
-        return None
+        pass
+    return os.environ.get("CIBC_CODE_COMMIT") or os.environ.get("SLOT_COMMIT") or "unknown"
 
 
 # ------------------------------------------------------------------------------------ the command
@@ -123,11 +125,16 @@ def probe_runs(run_paths: list[str], frames: int | None = None, settings: ProbeS
                   "cibc": None if cfg.cibc is None else {"style": cfg.cibc.style, "content": cfg.cibc.content},
                   "train_colors": cfg.train_colors, "frames": source["frames"], "iteration": source["iteration"],
                   **dataclasses.asdict(settings), "probe_commit": commit, "pooled": described,
-                  "states_from": [s["run"].path for s in sources],
+                  "states_from": [os.path.abspath(s["run"].path) for s in sources],
                   "per_seed": {kind: per_seed_figures(r) for kind, r in records_i.items()},
                   "summary": summarise(records_i, rng),
-                  "paired": {sources[j]["run"].path: paired(records_i["trained"], measured[j]["trained"], rng)
-                             for j in range(len(sources)) if j != i},
+                  # Each other run by its folder's name and what it is (a record moved elsewhere is still found).
+                  "paired": [{"run": os.path.abspath(sources[j]["run"].path),
+                              "name": os.path.basename(os.path.normpath(sources[j]["run"].path)),
+                              "agent": sources[j]["cfg"].agent_name, "train_colors": sources[j]["cfg"].train_colors,
+                              "cibc": sources[j]["cfg"].cibc is not None, "frames": sources[j]["frames"],
+                              "layers": paired(records_i["trained"], measured[j]["trained"], rng)}
+                             for j in range(len(sources)) if j != i],
                   "seconds": time.perf_counter() - started}
         target = out or source["run"].path
         with diskfull.writing("the probe's record", target):
@@ -167,10 +174,11 @@ def table(record: dict, layers=("pixels", "conv", "representation", "action", "q
             cells = [_cell(record["summary"][k][layer][name]) for k in ("trained", "initial", "trained_minus_initial")
                      if layer in record["summary"][k]]
             lines.append(f"    {LABELS[name]:28s}" + "".join(f"{c:>24s}" for c in cells))
-    for other, diff in record.get("paired", {}).items():
-        d = diff.get("representation", {}).get("style_sensitivity")
-        if d:
-            lines.append(f"  minus {other}: representation style sensitivity {_cell(d).strip()}")
+    for other in record.get("paired", []):
+        for layer in ("conv", "representation"):
+            d = other["layers"].get(layer, {}).get("style_sensitivity")
+            if d:
+                lines.append(f"  minus {other['name']}: {layer} style sensitivity {_cell(d).strip()}")
     return "\n".join(lines)
 
 

@@ -266,14 +266,15 @@ HEADS_INPUT = "representation"   # G_f's output: what the critics' heads read (t
 
 
 def probe_records(records: list[Record]) -> tuple[list[tuple[Record, dict]], list[str]]:
-    """(record, probe JSON) for every probe_<frames>.json of the probe's current form (it names its
-    code's commit) in the records' directories; and the paths of older ones (other definitions)."""
+    """(record, probe JSON) for every probe_<frames>.json of the probe's current form (its summary holds
+    trained, initial and their paired difference) in the records' directories; and the paths of
+    older ones (other definitions)."""
     import glob
     out, older = [], []
     for r in records:
         for path in sorted(glob.glob(os.path.join(r.path, "probe_*.json"))):
             probe = read_json(path)
-            if probe.get("probe_commit") is not None and "trained_minus_initial" in probe.get("summary", {}):
+            if "trained_minus_initial" in probe.get("summary", {}) and isinstance(probe.get("paired", []), list):
                 out.append((r, probe))
             elif probe.get("summary"):
                 older.append(path)
@@ -290,42 +291,57 @@ def _label(r: Record, probe: dict) -> str:
     return f"{column_title(r.variant)}, {probe['frames'] // 1000}k"
 
 
-def control_lines(found: list[tuple[Record, dict]], root: str) -> list[str]:
+def _mate(found: list[tuple[Record, dict]], r: Record, other: dict):
+    """The record a probe's other run is: the same task, the same frames, the folder of that name
+    (beside `r` first); None where it is not among the records."""
+    same = [(m, p) for m, p in found if m.task == r.task and p["frames"] == other["frames"]
+            and os.path.basename(os.path.normpath(m.path)) == other["name"]]
+    beside = [(m, p) for m, p in same if os.path.dirname(m.path) == os.path.dirname(r.path)]
+    return (beside or same or [None])[0]
+
+
+def control_lines(found: list[tuple[Record, dict]]) -> list[str]:
     """The positive control first: a run trained in shifted colours against the same agent trained in
-    the default ones, on common states: the style sensitivity at the heads' input must fall, the
-    paired interval excluding 0, or the probe is blind."""
+    the default ones, on common states: the style sensitivity at the heads' inputs (the actor's: the
+    conv features; the critics': G_f) must fall, the paired interval excluding 0, or the probe is blind."""
     lines = []
-    by_path = {os.path.abspath(r.path): (r, p) for r, p in found}
     for r, probe in found:
         if "trained in" not in r.variant:
             continue
-        for other, diff in probe.get("paired", {}).items():
-            mate = by_path.get(os.path.abspath(other))
-            base = r.variant.split(", trained in")[0]
-            if not mate or mate[0].variant != base or mate[1]["frames"] != probe["frames"]:
+        base = r.variant.split(", trained in")[0]
+        for other in probe.get("paired", []):
+            if other.get("train_colors", "none") != "none":
                 continue
-            d = diff[HEADS_INPUT]["style_sensitivity"]
-            sees = d["hi"] < 0
+            mate = _mate(found, r, other)
+            if mate is None:
+                lines += [f"**Positive control ({r.task}): the default-colour run it was probed with ({other['name']}) is "
+                          f"not among the records, so the control cannot be read.**", ""]
+                continue
+            if mate[0].variant != base:
+                continue
+            cells = {layer: other["layers"][layer]["style_sensitivity"] for layer in ("conv", "representation")}
+            sees = [layer for layer, d in cells.items() if d["hi"] < 0]
+            verdict = ("Both intervals exclude 0: the probe sees the reduction that training in shifted colours makes."
+                       if len(sees) == 2 else
+                       f"**Only the {sees[0]} interval excludes 0.**" if sees else
+                       "**Neither interval excludes 0: the probe does not see the reduction that training in shifted "
+                       "colours should make, so its other readings below cannot bear a claim.**")
             lines += [f"**Positive control ({r.task}, {probe['frames'] // 1000}k frames, {probe['pooled']['states']} common "
                       f"states): {column_title(r.variant)} minus {column_title(base)}, style sensitivity at the heads' "
-                      f"input (G_f): {probe_cell(d)}.** " + (
-                          "The interval excludes 0: the probe sees the reduction that training in shifted colours makes."
-                          if sees else "**The interval does not exclude 0: the probe does not see the reduction that "
-                          "training in shifted colours should make, so its other readings below cannot bear a claim.**"),
-                      ""]
+                      f"inputs: conv (the actor's) {probe_cell(cells['conv'])}, G_f (the critics') "
+                      f"{probe_cell(cells['representation'])}.** {verdict}", ""]
     return lines
 
 
 def probe_table(records: list[Record], root: str = "results") -> list[str]:
     """Each probe: per layer, the trained encoders, the run's initial ones and their difference paired
-    by seed (mean [95% bootstrap over seeds and settings]); then each pair of runs on common states."""
+    by seed (mean [95% interval over seeds and settings]); then each pair of runs on common states."""
     found, older = probe_records(records)
-    if not found:
-        return ["No probe of the current form yet."]
-    lines = control_lines(found, root)
-    lines += ["| task | scale | setting | run | layer | encoder | " + " | ".join(PROBE_FIGURES).replace("_", " ")
-              + " | n |", "|---" * (7 + len(PROBE_FIGURES)) + "|"]
+    lines = control_lines(found) if found else ["No probe of the current form yet."]
     order = sorted(found, key=lambda rp: (rp[0].task, not rp[0].cpu, rp[0].setting, rp[1]["frames"], rp[0].variant))
+    if found:
+        lines += ["| task | scale | setting | run | layer | encoder | " + " | ".join(PROBE_FIGURES).replace("_", " ")
+                  + " | n |", "|---" * (7 + len(PROBE_FIGURES)) + "|"]
     for r, probe in order:
         for layer in PROBE_LAYERS:
             for kind, name in (("trained", "trained"), ("initial", "initial"), ("trained_minus_initial", "trained − initial")):
@@ -336,21 +352,22 @@ def probe_table(records: list[Record], root: str = "results") -> list[str]:
                 lines.append(f"| {r.task} | {'CPU' if r.cpu else 'GPU'} | {r.setting} | {_label(r, probe)} | {layer} | "
                              f"{name} | " + " | ".join(probe_cell(figures.get(f)) for f in PROBE_FIGURES) +
                              f" | {n if not isinstance(n, list) else n[0]} |")
-    pairs = [(r, probe, other, diff) for r, probe in order for other, diff in sorted(probe.get("paired", {}).items())]
+    pairs = [(r, probe, other) for r, probe in order for other in probe.get("paired", [])]
     if pairs:
-        names = {os.path.abspath(r.path): _label(r, p) for r, p in found}
-        lines += ["", "Runs against each other on their common states (trained encoders; seeds of each run drawn "
-                      "apart, settings together):", "",
+        lines += ["", "Runs against each other on their common states (trained encoders; Welch over each run's "
+                      "seeds, widened by the settings):", "",
                   "| task | run | minus | layer | " + " | ".join(PROBE_FIGURES).replace("_", " ") + " |",
                   "|---" * (4 + len(PROBE_FIGURES)) + "|"]
-        for r, probe, other, diff in pairs:
+        for r, probe, other in pairs:
+            mate = _mate(found, r, other)
+            name = _label(*mate) if mate else other["name"]
             for layer in ("conv", "representation", "action", "q"):
-                if layer in diff:
-                    lines.append(f"| {r.task} | {_label(r, probe)} | {names.get(os.path.abspath(other), other)} | {layer} | "
-                                 + " | ".join(probe_cell(diff[layer].get(f)) for f in PROBE_FIGURES) + " |")
+                if layer in other["layers"]:
+                    lines.append(f"| {r.task} | {_label(r, probe)} | {name} | {layer} | "
+                                 + " | ".join(probe_cell(other["layers"][layer].get(f)) for f in PROBE_FIGURES) + " |")
     if older:
-        lines += ["", "Not shown: probes of an earlier form (other targets, folds and layers; no record of their "
-                      "code): " + ", ".join(os.path.relpath(p, root) for p in older) + "."]
+        lines += ["", "Not shown: probes of an earlier form (other targets, folds and layers): "
+                  + ", ".join(os.path.relpath(p, root) for p in older) + "."]
     return lines
 
 
@@ -484,7 +501,8 @@ def build(root: str, out: str, plots: str | None) -> str:
               "same distances unsquared (1: style ignored, 0: as far as a new state). Content R²: ridge to the "
               "physics state on held-out episodes in default and shifted colours; style R²: ridge to the "
               "setting's colours on held-out settings (folds by episode and by setting; R² at the conv and "
-              "representation layers only). Mean [95% bootstrap interval over seeds and colour settings].", ""]
+              "representation layers only). Mean [95% interval: Student t over seeds, widened by the colour settings' "
+              "variance; n = seeds].", ""]
     lines += probe_table(records, root)
     lines += [""]
     lines += ["## CPU-scale learning check", "",

@@ -65,6 +65,14 @@ def _site_rgba(m: mujoco.MjModel, i: int) -> np.ndarray:
     return _rgba(m, m.site_rgba[i], m.site_matid[i])
 
 
+def visible_objects(model: mujoco.MjModel) -> tuple[list[int], list[int]]:
+    """(geom ids, site ids) the camera draws: groups 0-2 with a non-zero alpha (MuJoCo's default
+    `mjvOption`), as the renderer draws them and the probe's content targets follow them."""
+    geoms = [i for i in range(model.ngeom) if model.geom_group[i] < 3 and _geom_rgba(model, i)[3] > 0]
+    sites = [i for i in range(model.nsite) if model.site_group[i] < 3 and _site_rgba(model, i)[3] > 0]
+    return geoms, sites
+
+
 def _texture_2d(m: mujoco.MjModel, mat: int) -> int:
     """Id of the material's 2D (RGB role) texture, or -1."""
     if mat < 0:
@@ -116,15 +124,13 @@ class Renderer:
         if height <= 0 or width <= 0:
             raise ValueError(f"image size must be positive, got {height}x{width}")
         self.height, self.width, self.camera_id = int(height), int(width), int(camera_id)
-        visible = [i for i in range(model.ngeom)
-                   if model.geom_group[i] < 3 and _geom_rgba(model, i)[3] > 0]
+        visible, sites = visible_objects(model)
         unsupported = [i for i in visible if model.geom_type[i] in (_MESH, _HFIELD)]
         if unsupported:
             names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) for i in unsupported]
             raise ValueError(f"the ray-cast renderer does not draw meshes or height fields: {names}")
         # Sites are drawn as MuJoCo draws them by default (groups 0-2, non-zero alpha): finger turn's
         # target and tip, quadruped's pupils. They occlude geoms but are not geoms in `segmentation`.
-        sites = [i for i in range(model.nsite) if model.site_group[i] < 3 and _site_rgba(model, i)[3] > 0]
         self.ngeom = int(model.ngeom)
         groups = []
         for t in _INTERSECT:

@@ -76,7 +76,8 @@ def encoder_record(layers, state, observations, pooled: dict, colours: np.ndarra
         record = ps.distances(default[name], shifted[name], held, pairs)
         record["dimension"] = int(default[name].shape[-1])
         record["reason"] = ps.degenerate(record)
-        if name in REGRESSED:
+        finite = all(np.isfinite(a).all() for a in (default[name], shifted[name], styled[name]))
+        if name in REGRESSED and finite:
             record["content"] = ps.content_errors(default[name], shifted[name], held, pooled["targets"],
                                                   pooled["episode"])
             record["style"] = ps.style_errors(styled[name], colours)
@@ -142,6 +143,11 @@ def measure(sources: list[dict], settings: states.ProbeSettings) -> tuple[dict, 
         prober = states.prober_for(source["cfg"], source["agent"], settings)
         parts += prober.states(loop.policies(source["agent"], source["agents"], source["cfg"].seeds), source=i)
     pooled = states.pool(parts, settings.seed)
+    fitted = np.unique(pooled["episode"][~pooled["held"]])
+    if len(fitted) < 2:
+        from cibc_jax.config import ConfigError
+        raise ConfigError(f"the probe fits its content regression on the episodes it does not hold out and needs "
+                          f"at least 2 of them, here {len(fitted)}: raise --episodes (a quarter of each seed's are held out)")
     prober = states.prober_for(sources[0]["cfg"], sources[0]["agent"], settings)
     observations = prober.observations(pooled)
     pairs = content_pairs(len(pooled["held"]), settings.seed)

@@ -2,10 +2,13 @@
 shows, the states of several sources pooled, and their renders in default and shifted colours.
 
 A state is what re-renders it: the physics (qpos, qvel, task state) of its frame stack's times.
-Its content targets (`content_targets`) are every degree of freedom the pixels can show: each
-body's centre of mass, each hinge as (cos, sin), each slide's position, each free or ball joint's
-position and orientation (a quaternion, sign fixed), and qvel; columns constant over the pooled
-states or repeating another are dropped (`probe_stats.clean_columns`).
+Its content targets (`content_targets`) are what the camera can show of it: every drawn geom's and
+site's position relative to the camera (`envs.render.visible_objects`: targets drawn as geoms or
+sites, reacher's and finger turn's, included; a tracking camera's own travel is not visible, so it
+drops out), the camera's height (under a tracking camera, what the floor shows of the body's), each
+hinge as (cos, sin), each free or ball joint's orientation as its rotation matrix (continuous, where
+a sign-fixed quaternion jumps), and qvel. Columns constant over the pooled states or an affine
+function of another are dropped (`probe_stats.clean_columns`).
 """
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ import dataclasses
 
 import numpy as np
 
+from cibc_jax.envs.render import visible_objects
 from cibc_jax.probing.stats import SHIFT_SETTINGS, STYLE_FOLDS, STYLE_STATES, clean_columns
 
 RENDER_BLOCK = 32    # states per render call (the default probe's counts are multiples of it)
@@ -42,26 +46,29 @@ class ProbeSettings:
             raise ConfigError(f"DMC-GB's sets have 100 settings; --settings {self.settings} is more")
 
 
-def _unit_quaternion(q: np.ndarray) -> np.ndarray:
-    """q and -q are one orientation: the one with a non-negative first component."""
-    return np.where(q[..., :1] < 0, -q, q)
+def rotation_matrices(q: np.ndarray) -> np.ndarray:
+    """(N, 9) rotation matrices of unit quaternions (N, 4) (w, x, y, z): q and -q give the same."""
+    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
 
 
-def content_targets(qpos: np.ndarray, qvel: np.ndarray, xipos: np.ndarray, joint_types, joint_qposadr) -> np.ndarray:
-    """(N, P) targets of N states: each body's centre of mass (`xipos` (N, bodies, 3), the world
-    excluded), each joint's coordinates (hinge: cos, sin; slide: position; free: position and unit
-    quaternion; ball: unit quaternion), and qvel."""
+def content_targets(qpos: np.ndarray, qvel: np.ndarray, positions: np.ndarray, camera_height: np.ndarray,
+                    joint_types, joint_qposadr) -> np.ndarray:
+    """(N, P) targets of N states: the drawn objects' positions relative to the camera (`positions`
+    (N, K, 3)), the camera's height (N,), each joint's orientation (hinge: cos, sin; free and ball:
+    the rotation matrix; a slide moves only positions, which the positions hold), and qvel."""
     n = len(qpos)
-    columns = [np.asarray(xipos, float).reshape(n, -1)]
+    columns = [np.asarray(positions, float).reshape(n, -1), np.asarray(camera_height, float).reshape(n, 1)]
     for kind, at in zip(np.asarray(joint_types), np.asarray(joint_qposadr)):
         if kind == HINGE:
             columns += [np.cos(qpos[:, at:at + 1]), np.sin(qpos[:, at:at + 1])]
-        elif kind == SLIDE:
-            columns.append(qpos[:, at:at + 1])
         elif kind == FREE:
-            columns += [qpos[:, at:at + 3], _unit_quaternion(qpos[:, at + 3:at + 7])]
+            columns.append(rotation_matrices(qpos[:, at + 3:at + 7]))
         elif kind == BALL:
-            columns.append(_unit_quaternion(qpos[:, at:at + 4]))
+            columns.append(rotation_matrices(qpos[:, at:at + 4]))
     columns.append(np.asarray(qvel, float))
     return np.concatenate([np.asarray(c, float) for c in columns], axis=1)
 
@@ -89,9 +96,14 @@ class Prober:
         self.env = env
         greedy = seeds.act_seeds(cfg.seed_loop, agent, deterministic=True)
         default_set = jnp.asarray(env.color_ranges["default"], jnp.int32)
+        geoms, sites = visible_objects(model)
+        geoms, sites, camera = jnp.asarray(geoms, jnp.int32), jnp.asarray(sites, jnp.int32), env.renderer.camera_id
 
-        def physics(state):   # what re-renders a state, and the bodies' centres of mass (world excluded)
-            return state.data.qpos, state.data.qvel, state.info["task"], state.data.xipos[..., 1:, :]
+        def physics(state):   # what re-renders a state, and what the camera shows of it (positions relative to it)
+            d = state.data
+            origin = d.cam_xpos[..., camera, :]
+            shown = jnp.concatenate([d.geom_xpos[..., geoms, :], d.site_xpos[..., sites, :]], axis=-2)
+            return d.qpos, d.qvel, state.info["task"], (shown - origin[..., None, :], origin[..., 2])
 
         @jax.jit
         def rollout(policies, keys):   # keys (S, E) -> qpos (S, E, T + 1, nq), qvel, task state, xipos
@@ -128,8 +140,12 @@ class Prober:
         per_episode = max(2, st.states // (n_seeds * st.episodes))
         keys = jax.vmap(lambda s: jax.random.split(jax.random.fold_in(jax.random.PRNGKey(st.seed + 7919), s),
                                                    st.episodes))(np.arange(n_seeds) + 1000 * source)
-        qpos, qvel, task, xipos = jax.device_get(self._rollout(policies, keys))
+        qpos, qvel, task, (positions, height) = jax.device_get(self._rollout(policies, keys))
         out, steps, k = [], qpos.shape[2], self.cfg.frame_stack
+        if per_episode > steps:
+            from cibc_jax.config import ConfigError
+            raise ConfigError(f"--states {st.states} over {n_seeds} seed(s) x {st.episodes} episodes asks {per_episode} "
+                              f"states of each episode, which has {steps}; lower --states or raise --episodes")
         for s in range(n_seeds):
             rng = np.random.default_rng([st.seed, source, s])
             t = np.concatenate([np.sort(rng.choice(steps, per_episode, replace=False)) for _ in range(st.episodes)])
@@ -137,8 +153,8 @@ class Prober:
             times = np.maximum(t[:, None] - np.arange(k - 1, -1, -1)[None], 0)   # each state's stack
             tree = {"qpos": qpos, "qvel": qvel, **{f"task/{n}": v for n, v in task.items()}}
             stack = {name: np.asarray(leaf)[s][e[:, None], times] for name, leaf in tree.items()}
-            targets = content_targets(stack["qpos"][:, -1], stack["qvel"][:, -1], np.asarray(xipos)[s][e, t],
-                                      *self.joints)
+            targets = content_targets(stack["qpos"][:, -1], stack["qvel"][:, -1], np.asarray(positions)[s][e, t],
+                                      np.asarray(height)[s][e, t], *self.joints)
             held = e >= st.episodes - max(1, st.episodes // 4)
             out.append({"stack": stack, "targets": targets, "held": held,
                         "episode": e + st.episodes * (s + 1000 * source)})

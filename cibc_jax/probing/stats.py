@@ -14,24 +14,28 @@ STYLE_FOLDS = 4      # the style regression's outer folds over the settings
 STYLE_STATES = 32    # held-out states whose renders in every setting the style regression sees
 SHIFT_SETTINGS = 8   # the settings the distances and the shifted content R² render the held-out states in
 COLLAPSE = 1e-10     # a denominator below this share of the features' mean square is degenerate
-BOOTSTRAP = 2000     # resamples of seeds and settings behind each interval
+SETTING_DRAWS = 500  # resamples of the colour settings behind each interval's settings variance
 
 
 # ------------------------------------------------------------------------------------ targets
 
-def clean_columns(y: np.ndarray) -> np.ndarray:
+def clean_columns(y: np.ndarray, tolerance: float = 1e-5) -> np.ndarray:
     """The mask of columns of `y` (N, P) to keep as regression targets: none that is constant over the
-    states (a fixed body, a joint at its limit throughout) and none that repeats an earlier kept one."""
+    states (a fixed body, a joint at its limit throughout) and none that is an affine function of an
+    earlier kept one (|correlation| within `tolerance` of 1: pendulum's pole x is its sin), so that
+    no degree of freedom counts twice once the targets are standardised."""
     keep, kept = np.zeros(y.shape[1], bool), []
     for j in range(y.shape[1]):
-        column = y[:, j]
+        column = np.asarray(y[:, j], float)
         scale = max(1.0, float(np.abs(column).max(initial=0.0)))
-        if float(np.std(column)) <= 1e-9 * scale:
+        std = float(np.std(column))
+        if not np.isfinite(std) or std <= 1e-7 * scale:
             continue
-        if any(np.allclose(column, y[:, k], rtol=0.0, atol=1e-9 * scale) for k in kept):
+        z = (column - column.mean()) / std
+        if any(abs(float(np.mean(z * k))) >= 1.0 - tolerance for k in kept):
             continue
         keep[j] = True
-        kept.append(j)
+        kept.append(z)
     return keep
 
 
@@ -68,33 +72,52 @@ def _solves(gram: np.ndarray, y: np.ndarray, lambdas) -> list[np.ndarray]:
     return [v @ (vy / (np.maximum(w, 0.0) + lam * scale)[:, None]) for lam in lambdas]
 
 
+def _scale(y: np.ndarray) -> np.ndarray:
+    """Each target's standard deviation, infinite (the target ignored) where it does not vary."""
+    mean, std = y.mean(0), y.std(0)
+    return np.where(std > 1e-8 * np.maximum(1.0, np.abs(mean)), std, np.inf)
+
+
+def _centred(raw: np.ndarray, fit: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """From the uncentred Gram matrix, the Gram matrices of features centred on the `fit` samples'
+    mean: fit x fit, and held x fit (no statistic of the held-out samples enters the fit)."""
+    k_ff, k_hf = raw[np.ix_(fit, fit)], raw[np.ix_(held, fit)]
+    col = k_ff.mean(0)          # <x_j, m> for the fit samples j
+    total = col.mean()          # <m, m>
+    k_ff = k_ff - col[None] - col[:, None] + total
+    k_hf = k_hf - k_hf.mean(1, keepdims=True) - col[None] + total
+    return k_ff, k_hf
+
+
 class Ridge:
     """Ridge regression in the dual form (the features may far outnumber the samples): features
     centred and targets standardised on the training samples; the penalty chosen by `INNER_FOLDS`-fold
     cross-validation over whole `groups` (never a sample of one episode or setting in the fit and
-    another in the validation), by the R² pooled over the folds. `lam` is the penalty chosen and
+    another in the validation; each fold's features centred and targets standardised on its own
+    fitting samples), by the R² pooled over the folds. `lam` is the penalty chosen and
     `at_edge` says it is the grid's first or last (the grid may then be too narrow)."""
 
     def __init__(self, x: np.ndarray, y: np.ndarray, groups: np.ndarray, lambdas=LAMBDAS, folds: int = INNER_FOLDS):
         x, y = np.nan_to_num(np.asarray(x, float)), np.nan_to_num(np.asarray(y, float))
-        self.x_mean, self.y_mean = x.mean(0), y.mean(0)
-        std = y.std(0)
-        self.y_std = np.where(std > 1e-8 * np.maximum(1.0, np.abs(self.y_mean)), std, np.inf)
+        if len(np.unique(np.asarray(groups))) < 2:
+            raise ValueError("a ridge fit needs at least 2 groups (episodes or settings) to choose its penalty")
+        self.x_mean, self.y_mean, self.y_std = x.mean(0), y.mean(0), _scale(y)
         self.x = x - self.x_mean
-        ys = (y - self.y_mean) / self.y_std
-        gram = self.x @ self.x.T
+        raw = x @ x.T   # uncentred: each inner fold centres on its own fitting samples
         fold = group_folds(groups, folds)
         sse, ss = np.zeros(len(lambdas)), 0.0
         for f in np.unique(fold):
-            held = fold == f
-            fit = gram[np.ix_(~held, ~held)]
-            ss += sse_ss(ys[held], 0.0, ys[~held].mean(0))[1]
-            for j, alpha in enumerate(_solves(fit, ys[~held], lambdas)):
-                sse[j] += sse_ss(ys[held], gram[np.ix_(held, ~held)] @ alpha, 0.0)[0]
+            held, fit = fold == f, fold != f
+            gram_fit, gram_cross = _centred(raw, fit, held)
+            mean, scale = y[fit].mean(0), _scale(y[fit])
+            y_fit, y_held = (y[fit] - mean) / scale, np.nan_to_num((y[held] - mean) / scale)
+            ss += float(np.sum(y_held ** 2))
+            for j, alpha in enumerate(_solves(gram_fit, y_fit, lambdas)):
+                sse[j] += float(np.sum((y_held - gram_cross @ alpha) ** 2))
         self.cv_r2 = [r2_of(e, ss) for e in sse]
         best = int(np.nanargmax(self.cv_r2)) if np.isfinite(self.cv_r2).any() else 0
         self.lam, self.at_edge = float(lambdas[best]), best in (0, len(lambdas) - 1)
-        (self.alpha,) = _solves(gram, ys, [lambdas[best]])
+        (self.alpha,) = _solves(self.x @ self.x.T, np.nan_to_num((y - self.y_mean) / self.y_std), [lambdas[best]])
 
     def standardised(self, y: np.ndarray) -> np.ndarray:
         return np.nan_to_num((np.asarray(y, float) - self.y_mean) / self.y_std)
@@ -138,6 +161,9 @@ def distances(default: np.ndarray, shifted: np.ndarray, held: np.ndarray, pairs:
 def degenerate(record: dict) -> str | None:
     """Why a layer's ratios are undefined (NaN), or None: every feature zero, or states that differ
     mapping to one point (a collapse of the representation)."""
+    values = [record["scale_sq"], record["content_sq"], *record["style_sq"]]
+    if not np.all(np.isfinite(values)):
+        return "non-finite: the layer gives NaN or inf"
     if record["scale_sq"] <= 0.0:
         return "dead: every feature is zero on every state"
     if record["content_sq"] <= COLLAPSE * record["scale_sq"]:
@@ -211,43 +237,68 @@ def figures_of(record: dict, shift_settings=None, style_settings=None) -> dict:
     return out
 
 
-def _draws(rng: np.random.Generator, n: int, draws: int) -> np.ndarray:
-    return rng.integers(0, n, (draws, n))
+def _seed_values(records_by_seed: list[dict], layer: str, shift=None, style=None) -> np.ndarray:
+    """(seeds, figures) of each seed's figures over the given settings (NaN where undefined)."""
+    return np.asarray([[figures_of(r[layer], shift, style)[f] for f in FIGURES] for r in records_by_seed], float)
+
+
+def _mean_var(x: np.ndarray) -> tuple[float, float, int]:
+    """(mean, variance with ddof 1, count) of the finite values of x (NaN where too few)."""
+    x = x[np.isfinite(x)]
+    mean = float(x.mean()) if len(x) else float("nan")
+    return mean, float(x.var(ddof=1)) if len(x) > 1 else float("nan"), len(x)
+
+
+def _estimate(a: np.ndarray, b: np.ndarray | None, paired: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    """Per figure: (point, the seeds' variance of it, its degrees of freedom, seeds used), from
+    per-seed values `a` (and `b`): a mean over seeds, a difference of two runs' means (Welch), or the
+    mean of per-seed differences (paired: a seed counts only where both sides are finite)."""
+    point, var, df, used = [], [], [], []
+    for j in range(a.shape[1]):
+        if b is None or paired:
+            m, v, n = _mean_var(a[:, j] if b is None else a[:, j] - b[:, j])
+            point.append(m)
+            var.append(v / n if n > 1 else float("nan"))
+            df.append(n - 1.0)
+            used.append(n)
+            continue
+        (ma, va, na), (mb, vb, nb) = _mean_var(a[:, j]), _mean_var(b[:, j])
+        sa, sb = (va / na if na > 1 else float("nan")), (vb / nb if nb > 1 else float("nan"))
+        welch = (sa + sb) ** 2 / (sa ** 2 / (na - 1) + sb ** 2 / (nb - 1)) if na > 1 and nb > 1 and sa + sb > 0 \
+            else min(na, nb) - 1.0
+        point.append(ma - mb)
+        var.append(sa + sb)
+        df.append(welch)
+        used.append([na, nb])
+    return np.asarray(point), np.asarray(var), np.asarray(df, float), used
 
 
 def interval(records_by_seed: list[dict], layer: str, rng: np.random.Generator, minus: list[dict] | None = None,
-             paired: bool = False, draws: int = BOOTSTRAP) -> dict:
-    """Each figure's mean over seeds and its 95% bootstrap interval, resampling the seeds and the
-    colour settings together. With `minus` (another encoder's records on the same states): the
-    difference of the means, the seeds of each side drawn apart (`paired`: the same seed indices,
-    e.g. a run's trained encoders against their own initial ones)."""
-    def mean_of(records, seeds_idx, shift, style):
-        values = [figures_of(records[i][layer], shift, style) for i in seeds_idx]
-        return {f: float(np.nanmean([v[f] for v in values])) if any(np.isfinite(v[f]) for v in values)
-                else float("nan") for f in FIGURES}
+             paired: bool = False, draws: int = SETTING_DRAWS) -> dict:
+    """Each figure's mean over seeds and its 95% interval: Student t over the seeds (the seeds are the
+    replication; a bootstrap of 3 seeds would be far too narrow), its variance widened by the colour
+    settings' own (the point's variance over `draws` resamples of the settings at fixed seeds). With
+    `minus` (another set of encoders on the same states): the difference of the runs' means, Welch's
+    degrees of freedom; `paired`: the mean of per-seed differences (e.g. a run's trained encoders
+    against their own initial ones), a seed used only where both sides are defined. `n`: the seeds used."""
+    from scipy import stats as st
     first = records_by_seed[0][layer]
     k_shift, k_style = len(first["style_sq"]), len(first["style"]["sse"]) if first.get("style") else 1
-    n = len(records_by_seed)
-    point = mean_of(records_by_seed, range(n), None, None)
-    if minus is not None:
-        other = mean_of(minus, range(len(minus)), None, None)
-        point = {f: point[f] - other[f] for f in FIGURES}
-    samples = {f: [] for f in FIGURES}
-    with np.errstate(invalid="ignore"):
-        for _ in range(draws):
-            shift, style = rng.integers(0, k_shift, k_shift), rng.integers(0, k_style, k_style)
-            seeds_a = rng.integers(0, n, n)
-            value = mean_of(records_by_seed, seeds_a, shift, style)
-            if minus is not None:
-                seeds_b = seeds_a if paired else rng.integers(0, len(minus), len(minus))
-                taken = mean_of(minus, seeds_b, shift, style)
-                value = {f: value[f] - taken[f] for f in FIGURES}
-            for f in FIGURES:
-                samples[f].append(value[f])
+    b_all = None if minus is None else _seed_values(minus, layer)
+    point, var, df, n = _estimate(_seed_values(records_by_seed, layer), b_all, paired)
+    resampled = []
+    for _ in range(draws):
+        shift, style = rng.integers(0, k_shift, k_shift), rng.integers(0, k_style, k_style)
+        b = None if minus is None else _seed_values(minus, layer, shift, style)
+        resampled.append(_estimate(_seed_values(records_by_seed, layer, shift, style), b, paired)[0])
+    resampled = np.asarray(resampled, float).reshape(len(resampled), len(FIGURES))
     out = {}
-    for f in FIGURES:
-        s = np.asarray(samples[f], float)
-        s = s[np.isfinite(s)]
-        lo, hi = (np.percentile(s, [2.5, 97.5]).tolist() if len(s) else (float("nan"), float("nan")))
-        out[f] = {"mean": point[f], "lo": lo, "hi": hi, "n": n if minus is None else [n, len(minus)]}
+    for j, f in enumerate(FIGURES):
+        settings_var = _mean_var(resampled[:, j])[1] if draws > 1 else 0.0
+        settings_var = settings_var if np.isfinite(settings_var) else 0.0
+        seeds_var = var[j] if np.isfinite(var[j]) else 0.0   # one seed: the settings alone (said by n)
+        half = float(st.t.ppf(0.975, max(df[j], 1.0)) * np.sqrt(seeds_var + settings_var)) \
+            if np.isfinite(point[j]) else float("nan")
+        out[f] = {"mean": float(point[j]), "lo": float(point[j]) - half, "hi": float(point[j]) + half, "n": n[j],
+                  "seeds_sd": float(np.sqrt(seeds_var)), "settings_sd": float(np.sqrt(settings_var))}
     return out

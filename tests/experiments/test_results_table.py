@@ -186,14 +186,16 @@ def test_style_bias_section_puts_the_control_first_and_lists_each_layer_and_pair
             {"frames": 60000, "probe_commit": "abc1234", "pooled": {"states": 1024},
              "summary": {"trained": layers, "initial": {layer: figures(1.0) for layer in layers},
                          "trained_minus_initial": {layer: figures(sensitivity - 1.0) for layer in layers}},
-             "paired": {str(other): {layer: figures(difference) for layer in ("conv", "representation", "action", "q")}}}))
+             "paired": [{"run": str(other), "name": other.name, "frames": 60000,
+                         "train_colors": "easy" if other.name == "base_easy" else "none",
+                         "layers": {layer: figures(difference) for layer in ("conv", "representation", "action", "q")}}]}))
     probe(base, 0.3, easy, 0.2)
     probe(easy, 0.1, base, -0.2)
     (base / "probe_20000.json").write_text(json.dumps({"frames": 20000, "summary": {"trained": {}}}))
     text = results_table.build(str(root), str(tmp_path / "RESULTS.md"), None)
     section = text[text.index("## Style bias of the encoder"):text.index("## CPU-scale")]
     body = section.split("|", 1)[0]
-    assert "Positive control" in body and "-0.2 [-0.3, -0.1]" in body and "The interval excludes 0" in body
+    assert "Positive control" in body and "-0.2 [-0.3, -0.1]" in body and "Both intervals exclude 0" in body
     rows = [line for line in section.splitlines() if line.startswith("| cartpole_balance | CPU")]
     assert len(rows) == 2 * 5 * 3   # two runs x five layers x (trained, initial, paired difference)
     assert any("| representation | trained | 0.1 [0, 0.2] |" in r for r in rows)

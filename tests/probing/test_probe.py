@@ -111,6 +111,27 @@ def test_the_style_penalty_chosen_by_setting_does_not_reward_memorising_settings
     assert min(errors["lambdas"]) > probe_stats.LAMBDAS[0]
 
 
+def test_each_inner_fold_is_centred_and_standardised_on_its_own_fitting_samples():
+    """Features with no information and a target mean per setting: folds centred on the whole
+    training set (the validation fold included) scored R² near +0.1; honest folds score about 0.
+    And the inner R² equals one computed fold by fold from scratch."""
+    rng = np.random.default_rng(0)
+    setting = np.repeat(np.arange(24), 32)
+    y = np.repeat(rng.uniform(size=(24, 12)), 32, axis=0)
+    x = rng.normal(size=(len(y), 40))
+    fit = probe_stats.Ridge(x, y, setting)
+    assert max(fit.cv_r2) < 0.01, fit.cv_r2
+    folds, sse, ss = probe_stats.group_folds(setting, probe_stats.INNER_FOLDS), 0.0, 0.0
+    for f in np.unique(folds):
+        h = folds == f
+        mx, my, sy = x[~h].mean(0), y[~h].mean(0), y[~h].std(0)
+        xc = x[~h] - mx
+        (alpha,) = probe_stats._solves(xc @ xc.T, (y[~h] - my) / sy, [fit.lam])
+        sse += np.sum(((y[h] - my) / sy - (x[h] - mx) @ xc.T @ alpha) ** 2)
+        ss += np.sum(((y[h] - my) / sy) ** 2)
+    assert abs(fit.cv_r2[probe_stats.LAMBDAS.index(fit.lam)] - (1 - sse / ss)) < 1e-9
+
+
 def test_a_penalty_at_the_grids_edge_is_flagged_and_the_grid_reaches_up():
     assert max(probe_stats.LAMBDAS) >= 1e4
     rng = np.random.default_rng(0)
@@ -163,50 +184,82 @@ def test_the_numerator_and_denominator_tell_less_colour_from_more_content():
     assert abs(ratio - 100) < 1e-6
 
 
-def test_intervals_cover_settings_as_well_as_seeds():
-    """Three seeds with the same figures but settings that disagree: the interval is not a point."""
-    def record(style_sq):
-        return {"layer": {"style_sq": style_sq, "style_d": list(np.sqrt(style_sq)), "content_sq": 1.0, "content_d": 1.0,
-                          "scale_sq": 1.0}}
-    seeds = [record([0.1, 0.5, 0.9, 0.3])] * 3
-    out = probe_stats.interval(seeds, "layer", np.random.default_rng(0), draws=500)["style_sensitivity"]
-    assert abs(out["mean"] - 0.45) < 1e-12 and out["hi"] - out["lo"] > 0.2
-    lower = [record([0.05, 0.25, 0.45, 0.15])] * 3
-    diff = probe_stats.interval(seeds, "layer", np.random.default_rng(0), minus=lower, draws=500)["style_sensitivity"]
-    assert abs(diff["mean"] - 0.225) < 1e-12 and diff["lo"] > 0
+def _records(style_sq_by_seed):
+    return [{"layer": {"style_sq": list(v), "style_d": list(np.sqrt(v)), "content_sq": 1.0, "content_d": 1.0,
+                       "scale_sq": 1.0}} for v in style_sq_by_seed]
+
+
+def test_intervals_are_student_t_over_seeds_widened_by_the_settings():
+    """One setting: exactly the Student t interval over 3 seeds (a bootstrap of 3 seeds covered the
+    truth 74% of the time). Seeds that agree over settings that do not: not a point."""
+    from scipy import stats
+    rng = np.random.default_rng(0)
+    out = probe_stats.interval(_records([[0.1], [0.2], [0.3]]), "layer", rng, draws=50)["style_sensitivity"]
+    half = stats.t.ppf(0.975, 2) * 0.1 / np.sqrt(3)
+    assert abs(out["mean"] - 0.2) < 1e-12 and abs(out["hi"] - out["mean"] - half) < 1e-9 and out["n"] == 3
+    spread = probe_stats.interval(_records([[0.1, 0.5, 0.9, 0.3]] * 3), "layer", rng, draws=200)["style_sensitivity"]
+    assert abs(spread["mean"] - 0.45) < 1e-12 and spread["hi"] - spread["lo"] > 0.2 and spread["seeds_sd"] == 0.0
+    # Two runs (Welch): one seed each would say nothing about the seeds; three give t over Welch's df.
+    a, b = _records([[0.30], [0.32], [0.28]]), _records([[0.10], [0.14], [0.12]])
+    diff = probe_stats.interval(a, "layer", rng, minus=b, draws=50)["style_sensitivity"]
+    assert abs(diff["mean"] - 0.18) < 1e-12 and diff["lo"] > 0 and diff["n"] == [3, 3]
+
+
+def test_a_paired_difference_pairs_seeds_and_leaves_out_a_degenerate_one():
+    """Trained seed 0 collapsed (NaN): the difference is the mean of seeds 1 and 2's own differences."""
+    trained = _records([[0.5], [0.4], [0.6]])
+    trained[0]["layer"]["content_sq"] = 0.0                      # collapse: its ratios are NaN
+    initial = _records([[9.0], [0.5], [0.7]])
+    out = probe_stats.interval(trained, "layer", np.random.default_rng(0), minus=initial, paired=True,
+                               draws=20)["style_sensitivity"]
+    assert abs(out["mean"] - (-0.1)) < 1e-12 and out["n"] == 2
 
 
 # ------------------------------------------------------------------------------------ targets
 
-def test_content_targets_by_hand_and_without_constant_or_repeated_columns():
-    qpos = np.array([[0.0, np.pi / 2]])
-    y = probe_states.content_targets(qpos, np.array([[1.0, 2.0]]), np.zeros((1, 1, 3)), [probe_states.SLIDE,
-                                     probe_states.HINGE], [0, 1])
-    np.testing.assert_allclose(y, [[0, 0, 0, 0.0, np.cos(np.pi / 2), 1.0, 1.0, 2.0]], atol=1e-12)
-    keep = probe_stats.clean_columns(np.array([[1.0, 5.0, 1.0, 2.0], [2.0, 5.0, 2.0, 3.0]]))
-    assert keep.tolist() == [True, False, False, True]
+def test_content_targets_by_hand_and_without_constant_or_affine_copies():
+    qpos = np.array([[0.0, np.pi / 2, 1.0, 0.0, 0.0, 0.0]])   # a slide, a hinge, a ball joint at rest
+    y = probe_states.content_targets(qpos, np.array([[1.0, 2.0, 0.0, 0.0, 0.0]]), np.array([[[0.5, 0.0, -1.0]]]),
+                                     np.array([1.5]), [probe_states.SLIDE, probe_states.HINGE, probe_states.BALL],
+                                     [0, 1, 2])
+    np.testing.assert_allclose(y, [[0.5, 0, -1, 1.5, np.cos(np.pi / 2), 1.0, *np.eye(3).ravel(), 1, 2, 0, 0, 0]], atol=1e-12)
+    # q and -q are one orientation: one rotation matrix (a sign-fixed quaternion jumps at w = 0)
+    q = np.array([[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, -1.0], [0.01, 0.0, 0.0, 1.0], [-0.01, 0.0, 0.0, 1.0]])
+    m = probe_states.rotation_matrices(q)
+    np.testing.assert_allclose(m[0], m[1]) and np.testing.assert_allclose(m[2], m[3], atol=1e-3)
+    keep = probe_stats.clean_columns(np.array([[1.0, 5.0, 1.0, 2.0, 0.0], [2.0, 5.0, 2.0, 3.0, 1.0],
+                                               [4.0, 5.0, 4.0, 5.0, 0.0]]))
+    assert keep.tolist() == [True, False, False, False, True]   # constant, a copy, an affine copy dropped
 
 
 @pytest.mark.parametrize("task", sorted(__import__("cibc_jax.envs.tasks", fromlist=["TASKS"]).TASKS))
 def test_two_states_that_differ_in_one_joint_only_get_different_targets(task):
-    """Every degree of freedom shows: each joint moved alone (a hinge by 0.3 rad, a slide by 5 cm, a
-    free joint's position and its orientation apart) changes the targets (the shipped probe's
-    bodies' frames missed an end link's own rotation: cartpole's pole angle was no target)."""
+    """What the camera shows of each joint moved alone (a hinge by 0.3 rad, a slide by 5 cm, a free
+    joint's position and its orientation apart) changes the targets; the one exception is a
+    horizontal move that a tracking camera follows whole (walker's, cheetah's, hopper's root x:
+    nothing drawn moves against the camera). The shipped probe's bodies' frames missed an end
+    link's own rotation: cartpole's pole angle was no target."""
+    from cibc_jax.envs.render import visible_objects
     from cibc_jax.envs.tasks import REGISTRY
-    model = REGISTRY[task]().load_model()
-    data = mujoco.MjData(model)
+    spec = REGISTRY[task]()
+    model = spec.load_model()
+    spec.adjust_model(model)
+    data, camera = mujoco.MjData(model), spec.camera_id
+    geoms, sites = visible_objects(model)
 
-    def targets(qpos):
+    def shown(qpos):
         data.qpos[:] = qpos
-        mujoco.mj_kinematics(model, data)
-        return probe_states.content_targets(qpos[None], np.zeros((1, model.nv)), data.xipos[None, 1:].copy(),
-                                            model.jnt_type, model.jnt_qposadr)[0]
+        mujoco.mj_forward(model, data)
+        origin = data.cam_xpos[camera].copy()
+        positions = np.concatenate([data.geom_xpos[geoms], data.site_xpos[sites]]) - origin
+        return probe_states.content_targets(qpos[None], np.zeros((1, model.nv)), positions[None], origin[None, 2],
+                                            model.jnt_type, model.jnt_qposadr)[0], origin
     base = model.qpos0.copy()
-    reference = targets(base)
+    reference, origin = shown(base)
     for j in range(model.njnt):
         at, kind = model.jnt_qposadr[j], model.jnt_type[j]
         moves = {probe_states.HINGE: [(at, 0.3)], probe_states.SLIDE: [(at, 0.05)],
-                 probe_states.FREE: [(at, 0.05), "rotate"], probe_states.BALL: ["rotate"]}[kind]
+                 probe_states.FREE: [(at, 0.05), (at + 2, 0.05), "rotate"], probe_states.BALL: ["rotate"]}[kind]
         for move in moves:
             q = base.copy()
             if move == "rotate":
@@ -215,7 +268,10 @@ def test_two_states_that_differ_in_one_joint_only_get_different_targets(task):
                                    base[start:start + 4].copy())
             else:
                 q[move[0]] += move[1]
-            assert np.abs(targets(q) - reference).max() > 1e-6, (task, model.joint(j).name, move)
+            targets, moved = shown(q)
+            followed = model.cam_mode[camera] != 0 and abs(moved[2] - origin[2]) < 1e-9 and \
+                np.abs(moved - origin).max() > 0.02
+            assert np.abs(targets - reference).max() > 1e-6 or followed, (task, model.joint(j).name, move)
 
 
 # ------------------------------------------------------------------------------------ settings and layers
