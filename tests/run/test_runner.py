@@ -287,7 +287,7 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
     carry, _ = rd.RunDir(out).restore(fresh, TINY)
     rollout = episodes.episodes_program(TINY, agent, env, TINY.eval_episodes)
 
-    def episodes(policy, index):
+    def evaluation(policy, index):
         """(S,) mean returns of evaluation `index` of every seed's `policy` (seeds on the leading axis)."""
         rng = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, index), TINY.eval_episodes))(carry.eval_key)
         returns, _ = rollout(policy, jax.vmap(jax.vmap(lambda r: jax.random.split(r)[1]))(rng))
@@ -299,7 +299,7 @@ def test_in_loop_evaluation_equals_separate_deterministic_episodes(full_run):
     assert layout.cohorts == 2
     for index in (0, 1, 2):
         frozen = initial if index == 0 else jax.tree.map(lambda x: x[:, index % layout.cohorts], carry.evals.policy)
-        np.testing.assert_allclose(eval_rows[index]["eval_return"], episodes(frozen, index), rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(eval_rows[index]["eval_return"], evaluation(frozen, index), rtol=1e-4, atol=1e-3)
 
 
 @dataclasses.dataclass(frozen=True)
