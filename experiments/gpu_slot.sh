@@ -32,11 +32,14 @@
 # JAX's persistent compilation cache is JAX_CACHE (default .jax_cache_gpu): carry it to the next
 # machine with the same jax, jaxlib and card and the programs load instead of compiling.
 set -u
+# The project's environment where there is one (`make setup`'s .venv); the GPU image's python3 else.
+PY=python3
+[ -x "$(dirname "$0")/../.venv/bin/python" ] && PY="$(cd "$(dirname "$0")/.." && pwd)/.venv/bin/python"
 usage="usage: gpu_slot.sh owed SECONDS RES [--dry-run]  |  STEPS=... gpu_slot.sh RES"
 mode=steps
 if [ "${1:-}" = owed ]; then
   mode=owed; slot_seconds=${2:?$usage}; res=${3:?$usage}
-  if [ "${4:-}" = --dry-run ]; then exec python3 "$(dirname "$0")/owed.py" plan "$slot_seconds" --owed "${OWED:-$(dirname "$0")/owed.toml}" --root . --root "$res"; fi
+  if [ "${4:-}" = --dry-run ]; then exec "$PY" "$(dirname "$0")/owed.py" plan "$slot_seconds" --owed "${OWED:-$(dirname "$0")/owed.toml}" --root . --root "$res"; fi
   deadline=$(( $(date +%s) + ${slot_seconds%.*} ))
 else
   res=${1:?$usage}
@@ -53,46 +56,46 @@ stamp() { echo "== $(date -u +%T) $*" | tee -a "$res/slot.log"; }
 stamp "slot start: $STEPS${SLOT_COMMIT:+ (commit $SLOT_COMMIT)}"
 [ -n "${SLOT_COMMIT:-}" ] || stamp "warning: SLOT_COMMIT is not set: this slot's records name no commit, so the owed list counts them as other code"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >> "$res/slot.log" 2>&1
-python3 -c 'import jax, flax, optax, mujoco; print("jax", jax.__version__, jax.devices()[0].device_kind,
+"$PY" -c 'import jax, flax, optax, mujoco; print("jax", jax.__version__, jax.devices()[0].device_kind,
 "flax", flax.__version__, "optax", optax.__version__, "mujoco", mujoco.__version__)' >> "$res/slot.log" 2>&1
 ls "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | wc -l | sed 's/^/compilation cache entries at start: /' >> "$res/slot.log"
 
 step_seeds() {
   # One seed alone first (the one-seed target), then the seed-batched candidates at 5 seeds.
-  timeout ${SEEDS_SECONDS:-300} python3 "$here/bench_seeds.py" --seeds 5 --seed-counts 1 --forms map/xla \
+  timeout ${SEEDS_SECONDS:-300} "$PY" "$here/bench_seeds.py" --seeds 5 --seed-counts 1 --forms map/xla \
     --no-sampler --profile /tmp/prof_seeds --out "$res/seeds_1.json" 2>&1 | quiet | tee "$res/seeds.txt"
-  timeout ${SEEDS_SECONDS:-300} python3 "$here/bench_seeds.py" --seeds 5 --seed-counts 5 \
+  timeout ${SEEDS_SECONDS:-300} "$PY" "$here/bench_seeds.py" --seeds 5 --seed-counts 5 \
     --forms ${SEEDS_FORMS:-vmap/seedwise map/xla vmap/xla} --no-sampler --profile /tmp/prof_seeds \
     --out "$res/seeds_5.json" 2>&1 | quiet | tee -a "$res/seeds.txt"
   for d in /tmp/prof_seeds/*; do
-    echo "== $(basename "$d")"; python3 "$here/profile_summary.py" "$d" --top 40
+    echo "== $(basename "$d")"; "$PY" "$here/profile_summary.py" "$d" --top 40
   done > "$res/seeds_profile.txt" 2>&1
 }
 step_conv() {
-  timeout ${CONV_SECONDS:-150} python3 "$here/bench_conv.py" --out "$res/conv.json" 2>&1 | quiet | tee "$res/conv.txt"
+  timeout ${CONV_SECONDS:-150} "$PY" "$here/bench_conv.py" --out "$res/conv.json" 2>&1 | quiet | tee "$res/conv.txt"
 }
 step_update() {
-  timeout ${UPDATE_SECONDS:-300} python3 "$here/bench_update.py" --batch 512 --dtypes bfloat16 \
+  timeout ${UPDATE_SECONDS:-300} "$PY" "$here/bench_update.py" --batch 512 --dtypes bfloat16 \
     --variants baseline full --layouts ${LAYOUTS:-plain pad s2d} --out "$res/update_after.json" 2>&1 | quiet \
     | tee "$res/update_after.txt"
-  timeout ${SEEDS_SECONDS:-150} python3 "$here/bench_seeds.py" --seeds 1 --seed-counts 1 --forms map/xla \
+  timeout ${SEEDS_SECONDS:-150} "$PY" "$here/bench_seeds.py" --seeds 1 --seed-counts 1 --forms map/xla \
     --no-sampler --profile /tmp/prof_update --out "$res/update_seeds_1.json" 2>&1 | quiet | tee -a "$res/update_after.txt"
   for d in /tmp/prof_update/*; do
-    echo "== $(basename "$d")"; python3 "$here/profile_summary.py" "$d" --top 40
+    echo "== $(basename "$d")"; "$PY" "$here/profile_summary.py" "$d" --top 40
   done > "$res/update_profile.txt" 2>&1
 }
 step_flags() {
-  local names; names=${FLAG_SETS:-$(python3 -c 'from cibc_jax.xla_flags import CANDIDATES; print(*CANDIDATES)')}
+  local names; names=${FLAG_SETS:-$("$PY" -c 'from cibc_jax.xla_flags import CANDIDATES; print(*CANDIDATES)')}
   for name in $names; do
-    local flags; flags=$(python3 -c "from cibc_jax.xla_flags import CANDIDATES; print(*CANDIDATES['$name'])")
+    local flags; flags=$("$PY" -c "from cibc_jax.xla_flags import CANDIDATES; print(*CANDIDATES['$name'])")
     echo "== flags $name: $flags"
-    XLA_FLAGS="${XLA_FLAGS:-} $flags" CIBC_XLA_DEFAULTS=0 timeout ${FLAG_SECONDS:-100} python3 "$here/bench_update.py" \
+    XLA_FLAGS="${XLA_FLAGS:-} $flags" CIBC_XLA_DEFAULTS=0 timeout ${FLAG_SECONDS:-100} "$PY" "$here/bench_update.py" \
       --batch 512 --dtypes bfloat16 --variants full --out "$res/flags_$name.json" 2>&1 | quiet
   done | tee "$res/flags.txt"
 }
 step_before() {
   [ -d .before/cibc_jax ] || { echo "no .before/cibc_jax: skipped"; return; }
-  PYTHONPATH="$PWD/.before:${PYTHONPATH:-}" timeout ${BEFORE_SECONDS:-150} python3 "$here/bench_update.py" \
+  PYTHONPATH="$PWD/.before:${PYTHONPATH:-}" timeout ${BEFORE_SECONDS:-150} "$PY" "$here/bench_update.py" \
     --batch 512 --dtypes bfloat16 --variants baseline full --out "$res/update_before.json" 2>&1 | quiet \
     | tee "$res/update_before.txt"
 }
@@ -103,21 +106,21 @@ step_train() {
   ( while sleep 10; do cp "$run/config.json" "$run/metrics.jsonl" "$res/" 2>/dev/null; done ) & local copier=$!
   # TRAIN_TREE: run another commit's code (a `git archive` of it, unpacked in an ignored folder).
   local tree; tree=$(cd "${TRAIN_TREE:-.}" && pwd); local run_abs=$PWD/$run
-  ( cd "$tree" && PYTHONPATH="${SITE:-/tmp/site}:$tree" timeout ${TRAIN_SECONDS:-330} python3 -m cibc_jax.train \
+  ( cd "$tree" && PYTHONPATH="${SITE:-/tmp/site}:$tree" timeout ${TRAIN_SECONDS:-330} "$PY" -m cibc_jax.train \
       --task walker_walk --no-progress --out "$run_abs" \
       ${TRAIN_ARGS:---frames 40000 --num-envs 20 --bf16 --eval-every 10000} ) 2>&1 | quiet > "$res/train.log"
   echo "train exit ${PIPESTATUS[0]}" >> "$res/train.log"
   kill $copier 2>/dev/null
   cp "$run/config.json" "$run/metrics.jsonl" "$res/" 2>/dev/null
-  python3 "$here/run_summary.py" "$run" --json "$res/run_summary.json" > "$res/run_summary.txt" 2>&1
-  python3 "$here/plot.py" "$run" --out "$res/curve.png" >> "$res/run_summary.txt" 2>&1
+  "$PY" "$here/run_summary.py" "$run" --json "$res/run_summary.json" > "$res/run_summary.txt" 2>&1
+  "$PY" "$here/plot.py" "$run" --out "$res/curve.png" >> "$res/run_summary.txt" 2>&1
   tail -n 4 "$res/train.log"; cat "$res/run_summary.txt"
 }
 step_stages() {
-  timeout ${STAGES_SECONDS:-300} python3 "$here/bench_train.py" --bf16 --iterations 20 --mode time \
+  timeout ${STAGES_SECONDS:-300} "$PY" "$here/bench_train.py" --bf16 --iterations 20 --mode time \
     --configs ${CONFIGS:-1x20} ${STAGES_ARGS:-} ${PROFILE---profile /tmp/cibc_profile} --out "$res/bench_train.json" 2>&1 | quiet \
     | tee "$res/bench_train.txt"
-  [ -d /tmp/cibc_profile ] && python3 "$here/profile_summary.py" /tmp/cibc_profile --top 30 > "$res/profile.txt" 2>&1
+  [ -d /tmp/cibc_profile ] && "$PY" "$here/profile_summary.py" /tmp/cibc_profile --top 30 > "$res/profile.txt" 2>&1
 }
 step_drq() {
   [ -d .drqv2/src ] || { echo "no .drqv2: skipped"; return; }
@@ -134,7 +137,7 @@ step_drq() {
     | tee "$res/drq_summary.json"
 }
 step_env() {
-  timeout ${ENV_SECONDS:-200} python3 "$here/bench_env.py" --tasks hopper_hop quadruped_run --envs 1 16 256 1024 \
+  timeout ${ENV_SECONDS:-200} "$PY" "$here/bench_env.py" --tasks hopper_hop quadruped_run --envs 1 16 256 1024 \
     --steps 10 --out "$res/bench_env.json" 2>&1 | quiet | tee "$res/bench_env.txt"
 }
 
@@ -143,7 +146,7 @@ run_owed() {
   local name=$1 record=$2 kind=$3 command=$4 limit=$5
   local rec="$res/$record" log="$res/logs/$name.log" run=runs/$name
   mkdir -p "$rec" "$res/logs"; rm -rf "$run"
-  python3 - "$rec/source.json" "$name" "$command" <<'PY'
+  "$PY" - "$rec/source.json" "$name" "$command" <<'PY'
 import json, os, subprocess, sys, time
 try:
     card = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
@@ -161,10 +164,10 @@ PY
   echo "$name exit ${PIPESTATUS[0]}" >> "$log"
   kill $copier 2>/dev/null; wait $copier 2>/dev/null
   cp "$run/config.json" "$run/metrics.jsonl" "$rec/" 2>/dev/null
-  python3 "$here/run_summary.py" "$run" --json "$rec/run_summary.json" > "$res/logs/$name.summary.txt" 2>&1
-  python3 "$here/plot.py" "$run" --out "$rec/curve.png" >> "$res/logs/$name.summary.txt" 2>&1
+  "$PY" "$here/run_summary.py" "$run" --json "$rec/run_summary.json" > "$res/logs/$name.summary.txt" 2>&1
+  "$PY" "$here/plot.py" "$run" --out "$rec/curve.png" >> "$res/logs/$name.summary.txt" 2>&1
   # The encoder's style-bias probe of the final checkpoint (checkpoints stay on the device; its JSON travels).
-  timeout ${PROBE_SECONDS:-240} python3 -m cibc_jax.probe "$run" --out "$rec" > "$res/logs/$name.probe.txt" 2>&1
+  timeout ${PROBE_SECONDS:-240} "$PY" -m cibc_jax.probe "$run" --out "$rec" > "$res/logs/$name.probe.txt" 2>&1
   tail -n 3 "$log"; cat "$res/logs/$name.summary.txt" "$res/logs/$name.probe.txt"
 }
 
@@ -184,11 +187,11 @@ else
     esac
     ( res=$slot_res/bench; CONFIGS=${CONFIGS:-5x20:vmap:seedwise 1x20} STAGES_ARGS=${STAGES_ARGS:---no-breakdown} \
       SEEDS_FORMS=${SEEDS_FORMS:-vmap/seedwise map/xla} PROFILE=${PROFILE-} "step_$step" ) >> "$slot_res/slot.log" 2>&1
-  done < <(python3 "$here/owed.py" bench "$slot_seconds" --owed "$owed")
+  done < <("$PY" "$here/owed.py" bench "$slot_seconds" --owed "$owed")
   tried=()
   while :; do
     left=$(( deadline - $(date +%s) ))
-    line=$(python3 "$here/owed.py" next "$left" --owed "$owed" --root . --root "$slot_res" "${tried[@]/#/--skip=}") || break
+    line=$("$PY" "$here/owed.py" next "$left" --owed "$owed" --root . --root "$slot_res" "${tried[@]/#/--skip=}") || break
     [ -n "$line" ] || { stamp "nothing owed fits the ${left}s left"; break; }
     IFS=$'\t' read -r name record kind command <<< "$line"
     tried+=("$name")

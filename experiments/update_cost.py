@@ -6,7 +6,7 @@
 For each agent (its walker_walk reference config, `defaults.defaults_for`), with and without CIBC,
 and each `conv_layout`, compiles one `update` (an abstract batch of the agent's shape; nothing runs)
 on this machine's backend and prints XLA's FLOPs and bytes accessed of it, the number of
-convolutions, and those whose channel or batch dimension is off a multiple of 8
+convolutions and reductions, and the convolutions whose channel or batch dimension is off a multiple of 8
 (`tensor_cores.off_multiple`; their shapes with --list). XLA counts both branches of the
 update's conds (the CIBC steps that run every T_s updates), so a CIBC row is an upper bound of the
 amortised cost; compare rows, not absolute figures. FLOPs scale with --batch.
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import sys
 
 
@@ -43,11 +44,13 @@ def update_cost(agent_name: str, cibc: bool, layout: str, batch: int, dtype: str
     compiled = jax.jit(agent.update).lower(state, batch_shapes, jax.ShapeDtypeStruct((2,), jnp.uint32)).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    convs = conv_channels(compiled.as_text())
+    text = compiled.as_text()
+    convs = conv_channels(text)
     odd = off_multiple(convs)
     return dict(agent=agent_name, cibc=cibc, layout=layout, batch=batch, dtype=dtype, obs_shape=obs_shape,
                 backend=jax.default_backend(), gflops=cost.get("flops", 0) / 1e9,
                 gbytes=cost.get("bytes accessed", 0) / 1e9, convs=len(convs), off_multiple=len(odd),
+                reductions=len(re.findall(r"\breduce\(", text)),
                 off_multiple_convs=[dict(x=c["x"], kernel=c["kernel"], y=c["y"]) for c in odd])
 
 
@@ -71,7 +74,8 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(f"{agent_name:6s} cibc={cibc:4s} {layout:5s} {row['gflops']:9.3f} GFLOP "
                       f"({row['gflops'] / base['gflops']:.3f}x {base['layout']}) {row['gbytes']:8.3f} GB "
-                      f"{row['convs']:3d} convs, {row['off_multiple']:2d} off a multiple of 8", flush=True)
+                      f"{row['convs']:3d} convs, {row['off_multiple']:2d} off a multiple of 8, "
+                      f"{row['reductions']} reductions", flush=True)
                 if args.list:
                     for c in row["off_multiple_convs"]:
                         print(f"    x {c['x']} kernel {c['kernel']} -> {c['y']}")

@@ -155,8 +155,9 @@ class CIBC:
     # ---------------------------------------------------------------- one update
     def update_at(self, state: CIBCState, batch: dict, key, position):
         k_base, k_view, k_adversary, k_style, k_content = jax.random.split(key, 5)
-        # The images G_f trains on (the base's view of the replay observations: its crop or shift).
-        images = to_unit(self.base.encoder_view(batch["obs"], k_view))
+        # The images G_f trains on (the base's view of the replay observations: its crop or shift),
+        # made inside the branches that read them: CIBC's steps run 1 update in `transfer_every`.
+        images = lambda: to_unit(self.base.encoder_view(batch["obs"], k_view))
         s, cibc_metrics = self.cibc_update(state, images, k_adversary, k_style, k_content)
         base, metrics = self.base.update_at(s.base, batch, k_base, position)  # then critic and actor
         return s.replace(base=base), {**metrics, **cibc_metrics,
@@ -165,24 +166,28 @@ class CIBC:
     def cibc_update(self, state: CIBCState, images, k_adversary, k_style, k_content):
         """CIBC's share of one update, before the base's (Algorithm 1): the transfer nets every
         `transfer_every` updates, then the encoder's adversarial step every `encoder_adv_every`.
-        `images` float (B, H, W, C) in [0, 1]. (state, metrics with their `counts`)."""
+        `images` float (B, H, W, C) in [0, 1], or a function of no arguments that makes them: then
+        they are made only inside the conds' branches that run a step, not on every update.
+        (state, metrics with their `counts`)."""
         c = self.config
+        make_images = images if callable(images) else (lambda: images)
         step = state.step + 1
         names = self.metric_names()
 
-        def transfer_part(s, run_it: bool):
+        def transfer_part(s, run_it: bool, x=None):
             if not run_it:
                 return s, {k: jnp.zeros(()) for k in names["transfer"]}
-            return self.transfer_step(s, images, k_style, k_content)
+            return self.transfer_step(s, make_images() if x is None else x, k_style, k_content)
 
-        def adversary_part(s, run_it: bool):
+        def adversary_part(s, run_it: bool, x=None):
             if not run_it:
                 return s, {k: jnp.zeros(()) for k in names["adversarial"]}
-            return self.adversarial_step(s, images, k_adversary)
+            return self.adversarial_step(s, make_images() if x is None else x, k_adversary)
 
         def both(s, run_it: bool):  # Algorithm 1: the transfer nets first, then the encoder's adversarial step
-            s, transfer = transfer_part(s, run_it)
-            s, adversarial = adversary_part(s, run_it)
+            x = make_images() if run_it else None
+            s, transfer = transfer_part(s, run_it, x)
+            s, adversarial = adversary_part(s, run_it, x)
             return s, {**transfer, **adversarial}
 
         s = state.replace(step=step)

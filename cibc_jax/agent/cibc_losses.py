@@ -11,8 +11,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from cibc_jax.agent.contrastive import (content_randomize, info_nce_logits, info_nce_loss, style_randomize,
-                                        uniform_cross_entropy)
+from cibc_jax.agent.contrastive import (content_randomize_within, info_nce_logits, info_nce_loss,
+                                        style_randomize_within, uniform_cross_entropy)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,7 +51,7 @@ def make_cibc_losses(config, transfer, features: Callable) -> CIBCLosses:
         y = transfer.apply({"params": style_params["net"]}, images)
         chex.assert_equal_shape([y, images])
         source, alpha = _source_and_alpha(key, b)
-        mixed = style_randomize(y, y[source], alpha, eps)
+        mixed = style_randomize_within(y, source, alpha, eps)   # SR(y, y[source])
         anchors, candidates = features(encoder_params, y), features(encoder_params, mixed)
         logits = info_nce_logits(anchors, candidates, w_style)
         chex.assert_shape(logits, (b, b))
@@ -63,7 +63,7 @@ def make_cibc_losses(config, transfer, features: Callable) -> CIBCLosses:
         y = transfer.apply({"params": content_params["net"]}, images)
         chex.assert_equal_shape([y, images])
         source, _ = _source_and_alpha(key, b)
-        mixed = content_randomize(y, y[source], eps)
+        mixed = content_randomize_within(y, source, eps)   # CR(y, y[source])
         anchors, candidates = features(encoder_params, y), features(encoder_params, mixed)
         logits = info_nce_logits(anchors, candidates, content_params["w"])
         chex.assert_shape(logits, (b, b))

@@ -41,6 +41,24 @@ def content_randomize(y: jnp.ndarray, y_content: jnp.ndarray, eps: float = 1e-5)
     return sigma * (y_content - mu_c) / sigma_c + mu
 
 
+def style_randomize_within(y: jnp.ndarray, source: jnp.ndarray, alpha: jnp.ndarray | float,
+                           eps: float = 1e-5) -> jnp.ndarray:
+    """`style_randomize(y, y[source], alpha)` (eqs. 2-6) with the statistics computed once over the
+    batch: stats(y)[source] is stats(y[source]) row for row, so the style maps are never gathered.
+    `source` (B,) int: the row whose statistics each row mixes in."""
+    mu, sigma = channel_stats(y, eps)
+    mix_sigma = alpha * sigma + (1 - alpha) * sigma[source]
+    mix_mu = alpha * mu + (1 - alpha) * mu[source]
+    return mix_sigma * (y - mu) / sigma + mix_mu
+
+
+def content_randomize_within(y: jnp.ndarray, source: jnp.ndarray, eps: float = 1e-5) -> jnp.ndarray:
+    """`content_randomize(y, y[source])` (eq. 10) with the statistics computed once over the batch:
+    each row's own statistics on row `source`'s normalised content."""
+    mu, sigma = channel_stats(y, eps)
+    return sigma * (y[source] - mu[source]) / sigma[source] + mu
+
+
 def info_nce_logits(anchors: jnp.ndarray, candidates: jnp.ndarray, w: jnp.ndarray) -> jnp.ndarray:
     """Bilinear logits z_i W c_j with each row's max subtracted (CURL), (B, B)."""
     logits = anchors @ w @ candidates.T

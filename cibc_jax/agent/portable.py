@@ -63,7 +63,7 @@ def init(cibc: CIBC, key: jax.Array, encoder_params, obs_shape) -> CIBCState:
 def step(cibc: CIBC, aux: CIBCState, encoder_params, obs: jax.Array, key: jax.Array):
     """CIBC's share of one update on a batch of observations `obs` (B, H, W, C) uint8 (or floats in
     [0, 1]): (aux, encoder_params, metrics). `metrics["counts"]` is 1 for the parts that ran."""
-    images = to_unit(obs) if obs.dtype == jnp.uint8 else obs
+    images = (lambda: to_unit(obs)) if obs.dtype == jnp.uint8 else obs   # made inside the steps' branches
     k_adversary, k_style, k_content = jax.random.split(key, 3)
     s, metrics = cibc.cibc_update(aux.replace(base=encoder_params), images, k_adversary, k_style, k_content)
     return s.replace(base=None), s.base, metrics

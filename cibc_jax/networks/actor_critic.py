@@ -10,6 +10,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from cibc_jax.networks.activations import relu
 from cibc_jax.networks.encoder import EncoderHead
 
 
@@ -25,7 +26,7 @@ class MLP(nn.Module):
     def __call__(self, x):
         x = x.astype(self.dtype)
         for i in range(self.hidden_layers):
-            x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name=f"hidden{i}")(x))
+            x = relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name=f"hidden{i}")(x))
         out_dtype = self.out_dtype or self.dtype
         return nn.Dense(self.out_dim, dtype=out_dtype, name="out")(x.astype(out_dtype)).astype(jnp.float32)
 

@@ -15,6 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from cibc_jax.networks.activations import relu
 from cibc_jax.networks.conv import make_conv
 
 _LINEAR = dict(kernel_init=nn.initializers.orthogonal(1.0), bias_init=nn.initializers.zeros)
@@ -46,7 +47,7 @@ class CURLConvs(nn.Module):
         x = x.astype(self.dtype) / 255 if x.dtype == jnp.uint8 else x.astype(self.dtype)
         for i in range(self.num_layers):
             stride = 2 if i == 0 else 1
-            x = nn.relu(make_conv("xla", self.num_filters, (stride, stride), "VALID", self.dtype, name=f"conv{i}",
+            x = relu(make_conv("xla", self.num_filters, (stride, stride), "VALID", self.dtype, name=f"conv{i}",
                                   kernel_init=delta_orthogonal(), bias_init=nn.initializers.zeros,
                                   layout=self.conv_layout)(x))
         return x.reshape(batch_shape + (-1,)).astype(jnp.float32)
@@ -95,8 +96,8 @@ class CURLActor(nn.Module):
     @nn.compact
     def __call__(self, h):
         z = CURLHead(self.feature_dim, self.dtype, name="head")(h)
-        x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="trunk0", **_LINEAR)(z.astype(self.dtype)))
-        x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="trunk1", **_LINEAR)(x))
+        x = relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="trunk0", **_LINEAR)(z.astype(self.dtype)))
+        x = relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="trunk1", **_LINEAR)(x))
         out = nn.Dense(2 * self.action_size, dtype=self.dtype, name="trunk2", **_LINEAR)(x).astype(jnp.float32)
         mean, log_std = jnp.split(out, 2, axis=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (jnp.tanh(log_std) + 1)
@@ -113,8 +114,8 @@ class CURLQ(nn.Module):
         x = jnp.concatenate([z, action.astype(z.dtype)], -1).astype(self.dtype)
         out = []
         for name in ("q1", "q2"):
-            y = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name=f"{name}_0", **_LINEAR)(x))
-            y = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name=f"{name}_1", **_LINEAR)(y))
+            y = relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name=f"{name}_0", **_LINEAR)(x))
+            y = relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name=f"{name}_1", **_LINEAR)(y))
             # The last layer in float32: a bf16 Q would sit on a grid of 1/8 near 25.
             out.append(nn.Dense(1, dtype=jnp.float32, name=f"{name}_2", **_LINEAR)(y.astype(jnp.float32))[..., 0])
         return tuple(out)

@@ -11,6 +11,7 @@ import math
 import flax.linen as nn
 import jax.numpy as jnp
 
+from cibc_jax.networks.activations import relu
 from cibc_jax.networks.conv import make_conv
 
 _LINEAR = dict(kernel_init=nn.initializers.orthogonal(1.0), bias_init=nn.initializers.zeros)
@@ -31,7 +32,7 @@ class DrQEncoder(nn.Module):
         x = x.reshape((-1,) + x.shape[-3:])
         x = (x.astype(self.dtype) / 255 if x.dtype == jnp.uint8 else x.astype(self.dtype)) - 0.5
         for i, stride in enumerate((2, 1, 1, 1)):
-            x = nn.relu(make_conv("xla", self.num_filters, (stride, stride), "VALID", self.dtype, name=f"conv{i}",
+            x = relu(make_conv("xla", self.num_filters, (stride, stride), "VALID", self.dtype, name=f"conv{i}",
                                   layout=self.conv_layout, **_CONV)(x))
         return x.reshape(batch_shape + (-1,)).astype(jnp.float32)
 
@@ -57,8 +58,8 @@ class MLP3(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="linear0", **_LINEAR)(x.astype(self.dtype)))
-        x = nn.relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="linear1", **_LINEAR)(x))
+        x = relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="linear0", **_LINEAR)(x.astype(self.dtype)))
+        x = relu(nn.Dense(self.hidden_dim, dtype=self.dtype, name="linear1", **_LINEAR)(x))
         out_dtype = self.out_dtype or self.dtype
         return nn.Dense(self.out_dim, dtype=out_dtype, name="linear2", **_LINEAR)(x.astype(out_dtype)).astype(
             jnp.float32)

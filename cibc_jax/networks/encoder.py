@@ -5,6 +5,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from cibc_jax.networks.activations import relu
 from cibc_jax.networks.conv import make_conv
 
 
@@ -46,7 +47,7 @@ def _convs(x: jnp.ndarray, num_filters: int, num_layers: int, dtype, conv: str, 
             x = PatchConv(num_filters, (3, 3), strides, dtype=dtype, name=f"conv{i}")(x)
         else:
             x = make_conv(conv, num_filters, strides, "VALID", dtype, name=f"conv{i}", layout=layout)(x)
-        x = nn.relu(x)
+        x = relu(x)
     return x.reshape(batch_shape + (-1,))
 
 

@@ -116,22 +116,57 @@ def conv_in_layout(conv: ConvFactory, x: jax.Array, kernel: jax.Array, strides: 
 
 
 _DEFINITION = re.compile(r"(%[\w.-]+) = (\w+)\[([\d,]*)\]")
-_CONVOLUTION = re.compile(r"(%[\w.-]+) = (\w+)\[([\d,]*)\]\S* convolution\((%[\w.-]+), (%[\w.-]+)\)"
-                          r".*?dim_labels=(\w+)_(\w+)->(\w+)")
+_ARRAY = re.compile(r"(\w+)\[([\d,]*)\]")
+_OPERAND = re.compile(r"(?:(\w+)\[([\d,]*)\]\S* )?(%[\w.-]+)")
+_CONV_OP = re.compile(r"(%[\w.-]+) = (.+?) (convolution|custom-call)\(([^)]*)\)(.*)")
+_LABELS = re.compile(r"dim_labels=(\w+)_(\w+)->(\w+)")
+_TARGET = re.compile(r'custom_call_target="([^"]+)"')
+# cuDNN's convolution custom-calls (XLA's GPU backend) and, for each, which of the forward
+# convolution's (input, kernel, output) its two operands and its result are; `dim_labels` are the
+# forward convolution's in all of them.
+CUDNN_CONVOLUTIONS = {
+    "__cudnn$convForward": ("x", "kernel", "y"),
+    "__cudnn$convBiasActivationForward": ("x", "kernel", "y"),
+    "__cudnn$convBackwardInput": ("y", "kernel", "x"),
+    "__cudnn$convBackwardFilter": ("x", "y", "kernel"),
+}
+
+
+def _dims(text: str) -> tuple:
+    return tuple(int(d) for d in text.split(",") if d)
 
 
 def conv_channels(hlo_text: str) -> list[dict]:
     """Each convolution of a compiled HLO module's text: its input, kernel and output shapes, the
     sizes of its channel dimensions (`channels`: the input's feature dim, the kernel's i and o, the
     output's feature dim) and its input's batch (`batch`: where a weight gradient is written as a
-    convolution over the batch, the image channels sit there)."""
-    shapes = {m.group(1): tuple(int(d) for d in m.group(3).split(",") if d) for m in _DEFINITION.finditer(hlo_text)}
+    convolution over the batch, the image channels sit there). `convolution` ops (XLA:CPU) and
+    cuDNN's convolution custom-calls (XLA:GPU: forward, fused bias+activation, the input and
+    filter gradients) alike; `kind` names which. A custom-call's shapes are those of the forward
+    convolution it belongs to, so a filter gradient's `x` is the forward input. A GPU module
+    convolution it cannot read raises, rather than pass a check on what it did not see."""
+    shapes = {m.group(1): (m.group(2), _dims(m.group(3))) for m in _DEFINITION.finditer(hlo_text)}
     out = []
-    for m in _CONVOLUTION.finditer(hlo_text):
-        y_shape = tuple(int(d) for d in m.group(3).split(",") if d)
-        x_shape, k_shape = shapes[m.group(4)], shapes[m.group(5)]
-        x_labels, k_labels, y_labels = m.group(6), m.group(7), m.group(8)
-        out.append(dict(x=x_shape, kernel=k_shape, y=y_shape, dtype=m.group(2),
+    for line in hlo_text.splitlines():
+        m = _CONV_OP.search(line)
+        if m is None:
+            continue
+        name, result, op, operands, attributes = m.groups()
+        if op == "custom-call":
+            target = _TARGET.search(attributes)
+            if target is None or target.group(1) not in CUDNN_CONVOLUTIONS:
+                continue
+            kind, roles = target.group(1), CUDNN_CONVOLUTIONS[target.group(1)]
+        else:
+            kind, roles = "convolution", ("x", "kernel", "y")
+        labels, first = _LABELS.search(attributes), _ARRAY.search(result)  # a custom-call's result: (array, workspace)
+        args = [(a, _dims(d)) if a else shapes.get(n) for a, d, n in _OPERAND.findall(operands)][:2]
+        if labels is None or first is None or len(args) < 2 or None in args:
+            raise ValueError(f"conv_channels cannot read the shapes or dim_labels of {name} ({kind})")
+        found = dict(zip(roles, [args[0][1], args[1][1], _dims(first.group(2))]))
+        x_shape, k_shape, y_shape = found["x"], found["kernel"], found["y"]
+        x_labels, k_labels, y_labels = labels.groups()
+        out.append(dict(x=x_shape, kernel=k_shape, y=y_shape, dtype=first.group(1), kind=kind,
                         batch=x_shape[x_labels.index("b")],
                         channels=(x_shape[x_labels.index("f")], k_shape[k_labels.index("i")],
                                   k_shape[k_labels.index("o")], y_shape[y_labels.index("f")])))

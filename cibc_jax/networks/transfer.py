@@ -4,6 +4,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
+from cibc_jax.networks.activations import relu
 from cibc_jax.networks.conv import make_conv
 
 
@@ -25,7 +26,7 @@ class TransferNet(nn.Module):
         batch_shape = x.shape[:-3]
         y = x.reshape((-1,) + x.shape[-3:]).astype(self.dtype)
         for i in range(self.num_layers - 1):
-            y = nn.relu(make_conv(self.conv, self.channels, (1, 1), "SAME", self.dtype, name=f"conv{i}",
+            y = relu(make_conv(self.conv, self.channels, (1, 1), "SAME", self.dtype, name=f"conv{i}",
                                    layout=self.conv_layout)(y))
         y = make_conv(self.conv, out_channels, (1, 1), "SAME", self.dtype, name=f"conv{self.num_layers - 1}",
                       layout=self.conv_layout)(y)

@@ -159,6 +159,23 @@ def test_dry_run_prints_the_plan_and_runs_nothing(repo):
     assert not (repo / "runs").exists() and not list(repo.glob("started_*"))
 
 
+def test_the_slot_uses_the_projects_environment_not_the_first_python3(repo, tmp_path):
+    """After `make setup` the slot scripts run on .venv/bin/python, whatever `python3` is on the PATH
+    (on a fresh clone the system's has none of the project's packages)."""
+    from paths import REPO
+    if not os.access(os.path.join(REPO, ".venv", "bin", "python"), os.X_OK):
+        pytest.skip("no .venv in this checkout (make setup makes it)")
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "python3").write_text("#!/bin/sh\necho 'ModuleNotFoundError: the wrong python3' >&2\nexit 1\n")
+    (fake / "python3").chmod(0o755)
+    env = dict(os.environ, OWED=str(repo / "owed.toml"), PATH=str(fake) + os.pathsep + os.environ["PATH"])
+    r = subprocess.run(["bash", os.path.join(EXPERIMENTS, "gpu_slot.sh"), "owed", "600", "res", "--dry-run"],
+                       cwd=repo, env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0 and "wrong python3" not in r.stderr, r.stderr
+    assert "done_run" in r.stdout
+
+
 @pytest.mark.slow   # two slots, each with two run summaries and plots: ~20 s
 def test_slot_runs_what_is_owed_and_fits_in_order(repo):
     r = _slot(repo, "60", "res")

@@ -79,6 +79,54 @@ def test_layouts_equal_the_plain_conv_in_values_and_gradients(layout, shape, ker
                                 jax.grad(loss(plain_conv(strides, padding)), argnums=(0, 1))(x, w), **TOL)
 
 
+def _values_and_grads(fn, x, w, g):
+    """fn(x, w) and the gradients of sum(fn(x, w) * g) in x and w, in one compiled program."""
+    return jax.jit(lambda x, w: (fn(x, w), jax.grad(lambda x, w: jnp.sum(fn(x, w) * g), argnums=(0, 1))(x, w)))(x, w)
+
+
+CASES_EXACT = [((2, 14, 12, 9), (3, 3, 9, 8), (2, 2), "VALID"), ((2, 13, 11, 9), (3, 3, 9, 8), (2, 2), "SAME"),
+               ((2, 10, 10, 32), (3, 3, 32, 9), (1, 1), "SAME")]
+
+
+@pytest.mark.parametrize("layout", ["pad", "s2d"])
+@pytest.mark.parametrize("shape,kernel,strides,padding", CASES_EXACT)
+def test_layouts_are_exact_on_integer_values(layout, shape, kernel, strides, padding):
+    """Integer-valued inputs, kernels and cotangents small enough that every sum is exact in float32:
+    the layouts' values and gradients equal the plain conv's with tolerance 0 (a wrong tap, a
+    shifted block or a padded channel that leaks shows here, not only beyond 1e-5)."""
+    kx, kk, kg = jax.random.split(jax.random.PRNGKey(7), 3)
+    x = jax.random.randint(kx, shape, -3, 4).astype(jnp.float32)
+    w = jax.random.randint(kk, kernel, -3, 4).astype(jnp.float32)
+    plain = plain_conv(strides, padding)
+    g = jax.random.randint(kg, plain(x, w).shape, -3, 4).astype(jnp.float32)
+    ours = lambda x, w: conv_in_layout(plain_conv, x, w, strides, padding, layout)  # noqa: E731
+    chex.assert_trees_all_equal(_values_and_grads(ours, x, w, g), _values_and_grads(plain, x, w, g))
+
+
+def _bf16_ulps(a, b):
+    """|a - b| in units of the last place of bf16 at max(|a|, |b|) (8 significant bits)."""
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    scale = np.maximum(np.abs(a), np.abs(b))
+    ulp = np.exp2(np.floor(np.log2(np.maximum(scale, np.finfo(np.float32).tiny))) - 7)
+    return np.abs(a - b) / ulp
+
+
+@pytest.mark.parametrize("layout", ["pad", "s2d"])
+@pytest.mark.parametrize("shape,kernel,strides,padding", CASES_EXACT)
+def test_layouts_in_bfloat16_are_within_one_ulp(layout, shape, kernel, strides, padding):
+    """bf16, what runs on a GPU: each output and gradient of a layout is within one bf16 ulp of the
+    plain conv's (both accumulate in float32 and round once; only the order of the sum differs)."""
+    kx, kk, kg = jax.random.split(jax.random.PRNGKey(8), 3)
+    x = jax.random.uniform(kx, shape).astype(jnp.bfloat16)
+    w = (jax.random.normal(kk, kernel) / np.sqrt(np.prod(kernel[:3]))).astype(jnp.bfloat16)
+    plain = plain_conv(strides, padding)
+    g = jax.random.normal(kg, plain(x, w).shape).astype(jnp.bfloat16)
+    ours = lambda x, w: conv_in_layout(plain_conv, x, w, strides, padding, layout)  # noqa: E731
+    ours, plain = _values_and_grads(ours, x, w, g), _values_and_grads(plain, x, w, g)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(plain)):
+        assert a.dtype == jnp.bfloat16 and _bf16_ulps(a, b).max() <= 1
+
+
 def test_resolve():
     assert resolve("auto", "cpu") == "plain" and resolve("auto", "gpu") == "s2d"
     assert resolve("pad", "cpu") == "pad"
@@ -183,3 +231,32 @@ def test_one_update_is_the_same_in_every_layout(agent_name):
     assert float(plain["style_infonce"]) != 0.0 and float(plain["adv_total"]) != 0.0
     for layout in ("s2d", "pad"):
         chex.assert_trees_all_close(step(layout), plain, rtol=1e-4, atol=1e-5)
+
+
+def _gpu_fixture(name: str) -> str:
+    import os
+    with open(os.path.join(os.path.dirname(__file__), "hlo", f"{name}.hlo")) as f:
+        return f.read()
+
+
+def test_conv_channels_reads_cudnn_calls_of_a_gpu_program():
+    """On a GPU every convolution is a cuDNN custom-call (no `convolution` op is left): each is read
+    with the forward convolution's shapes, whichever of them its operands and result are."""
+    text = _gpu_fixture("s2d")
+    assert " convolution(" not in text
+    convs = conv_channels(text)
+    assert [c["kind"] for c in convs] == ["__cudnn$convBiasActivationForward", "__cudnn$convForward",
+                                          "__cudnn$convBackwardInput", "__cudnn$convBackwardFilter"]
+    backward_input, backward_filter = convs[2], convs[3]
+    assert (backward_input["x"], backward_input["y"]) == ((512, 41, 41, 32), (512, 39, 39, 32))
+    assert (backward_filter["x"], backward_filter["kernel"]) == ((512, 42, 42, 40), (32, 2, 2, 40))
+    assert backward_filter["channels"] == (40, 40, 32, 32) and backward_filter["batch"] == 512
+    assert off_multiple(convs) == []          # cuBLAS's gemm beside them is not a convolution
+    plain = conv_channels(_gpu_fixture("plain"))
+    assert [c["channels"][0] for c in off_multiple(plain)] == [9, 9]
+
+
+def test_conv_channels_refuses_a_cudnn_call_it_cannot_read():
+    text = _gpu_fixture("plain").replace("dim_labels=", "labels=", 1)
+    with pytest.raises(ValueError, match="cudnn-conv-bias-activation.1"):
+        conv_channels(text)
