@@ -19,8 +19,9 @@ LAYERS = (
     ("the run's host side", ("cibc_jax.run",)),
     ("the commands' shared parser", ("cibc_jax.command_line",)),
     ("the commands", ("cibc_jax.train", "cibc_jax.evaluate", "cibc_jax.probe")),
+    ("the sweep (the commands as jobs)", ("cibc_jax.sweep",)),
 )
-FACES = LAYERS[-1][1]
+FACES = LAYERS[-2][1]
 MAX_LINES = 400
 MAX_TOP_ENTRIES = 15
 
@@ -116,7 +117,8 @@ def test_no_module_reaches_itself_through_its_imports():
 def test_the_checks_see_an_upward_import_and_a_circle():
     """The checks themselves, on a made-up graph: they would fail on either."""
     assert layer_of("cibc_jax.run.driver") > layer_of("cibc_jax.probing.measure") > layer_of("cibc_jax.program.loop")
-    assert layer_of("cibc_jax.envs.tasks.base") == 1 and layer_of("cibc_jax.probe") == len(LAYERS) - 1
+    assert layer_of("cibc_jax.envs.tasks.base") == 1 and layer_of("cibc_jax.probe") == len(LAYERS) - 2
+    assert layer_of("cibc_jax.sweep") == len(LAYERS) - 1
     with pytest.raises(AssertionError, match="in no layer"):
         layer_of("elsewhere.module")
 
