@@ -321,8 +321,12 @@ def control_lines(found: list[tuple[Record, dict]]) -> list[str]:
                 continue
             cells = {layer: other["layers"][layer]["style_sensitivity"] for layer in ("conv", "representation")}
             sees = [layer for layer, d in cells.items() if d["hi"] < 0]
+            opposite = [layer for layer, d in cells.items() if d["lo"] > 0]
             verdict = ("Both intervals exclude 0: the probe sees the reduction that training in shifted colours makes."
                        if len(sees) == 2 else
+                       f"**The {' and '.join(opposite)} interval{'s' if len(opposite) > 1 else ''} exclude{'' if len(opposite) > 1 else 's'} "
+                       "0 the other way: the run trained in shifted colours is more style-sensitive there, not less, "
+                       "so the probe's other readings below cannot bear a claim.**" if opposite else
                        f"**Only the {sees[0]} interval excludes 0.**" if sees else
                        "**Neither interval excludes 0: the probe does not see the reduction that training in shifted "
                        "colours should make, so its other readings below cannot bear a claim.**")

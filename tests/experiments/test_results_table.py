@@ -196,6 +196,12 @@ def test_style_bias_section_puts_the_control_first_and_lists_each_layer_and_pair
     section = text[text.index("## Style bias of the encoder"):text.index("## CPU-scale")]
     body = section.split("|", 1)[0]
     assert "Positive control" in body and "-0.2 [-0.3, -0.1]" in body and "Both intervals exclude 0" in body
+    probe(easy, 0.5, base, 0.2)   # the shifted-colour run more style-sensitive: the other way, also a failure
+    text = results_table.build(str(root), str(tmp_path / "RESULTS.md"), None)
+    body = text[text.index("## Style bias of the encoder"):text.index("## CPU-scale")].split("|", 1)[0]
+    assert "0.2 [0.1, 0.3]" in body and "conv and representation intervals exclude 0 the other way" in body
+    assert "cannot bear a claim" in body and "Both intervals exclude 0" not in body
+    probe(easy, 0.1, base, -0.2)
     rows = [line for line in section.splitlines() if line.startswith("| cartpole_balance | CPU")]
     assert len(rows) == 2 * 5 * 3   # two runs x five layers x (trained, initial, paired difference)
     assert any("| representation | trained | 0.1 [0, 0.2] |" in r for r in rows)
