@@ -50,7 +50,7 @@ def update_cost(agent_name: str, cibc: bool, layout: str, batch: int, dtype: str
     return dict(agent=agent_name, cibc=cibc, layout=layout, batch=batch, dtype=dtype, obs_shape=obs_shape,
                 backend=jax.default_backend(), gflops=cost.get("flops", 0) / 1e9,
                 gbytes=cost.get("bytes accessed", 0) / 1e9, convs=len(convs), off_multiple=len(odd),
-                reductions=len(re.findall(r"\breduce\(", text)),
+                reductions=len(re.findall(r"(?<![\w-])reduce\(", text)),   # not all-reduce
                 off_multiple_convs=[dict(x=c["x"], kernel=c["kernel"], y=c["y"]) for c in odd])
 
 

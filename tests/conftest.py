@@ -33,7 +33,10 @@ def cached_env(task: str, **overrides):
 # hands whole files to its two workers in collection order (--dist loadfile --no-loadscope-reorder);
 # by default xdist orders them by their number of tests, which started test_runner (11 tests) last,
 # on one worker, while the other sat idle.
-LONGEST_FIRST = ("test_runner.py", "test_checkpoints.py", "test_parity.py", "test_agent.py", "test_env.py",
+# 2026-12-25: the real-SLURM sweep (test_sweep.py, 646 s on 2 busy cores), the crash windows (~300 forked
+# cases), the tmpfs disk faults and the probe added; each file that trains its own tiny run goes early.
+LONGEST_FIRST = ("test_runner.py", "test_sweep.py", "test_checkpoints.py", "test_crash_windows.py", "test_parity.py",
+                 "test_diskfull.py", "test_agent.py", "test_env.py", "test_probe.py", "test_colors.py",
                  "test_captured_constants.py", "test_curl.py", "test_drqv2.py", "test_train.py", "test_seeds.py")
 
 

@@ -157,7 +157,14 @@ class CIBC:
         k_base, k_view, k_adversary, k_style, k_content = jax.random.split(key, 5)
         # The images G_f trains on (the base's view of the replay observations: its crop or shift),
         # made inside the branches that read them: CIBC's steps run 1 update in `transfer_every`.
-        images = lambda: to_unit(self.base.encoder_view(batch["obs"], k_view))
+        # Where the two steps have conds of their own, each makes the same view; the second from a
+        # clone of the key (the same values; one use of each key for JAX's key-reuse checker).
+        made = []
+
+        def images():
+            key = jax.random.clone(k_view) if made else k_view
+            made.append(key)
+            return to_unit(self.base.encoder_view(batch["obs"], key))
         s, cibc_metrics = self.cibc_update(state, images, k_adversary, k_style, k_content)
         base, metrics = self.base.update_at(s.base, batch, k_base, position)  # then critic and actor
         return s.replace(base=base), {**metrics, **cibc_metrics,

@@ -115,10 +115,11 @@ def conv_in_layout(conv: ConvFactory, x: jax.Array, kernel: jax.Array, strides: 
     return y[..., :features] if y.shape[-1] != features else y
 
 
-_DEFINITION = re.compile(r"(%[\w.-]+) = (\w+)\[([\d,]*)\]")
+_DEFINITION = re.compile(r"(%?[\w.-]+) = (\w+)\[([\d,]*)\]")
 _ARRAY = re.compile(r"(\w+)\[([\d,]*)\]")
-_OPERAND = re.compile(r"(?:(\w+)\[([\d,]*)\]\S* )?(%[\w.-]+)")
-_CONV_OP = re.compile(r"(%[\w.-]+) = (.+?) (convolution|custom-call)\(([^)]*)\)(.*)")
+_OPERAND = re.compile(r"(?:(\w+)\[([\d,]*)\]\S* )?(%?[\w.-]+)")
+_CONV_OP = re.compile(r"(%?[\w.-]+) = (.+?) (convolution|custom-call)\(([^)]*)\)(.*)")
+_CUDNN_CONV_TARGET = re.compile(r'custom_call_target="(__cudnn\$conv[^"]*)"')
 _LABELS = re.compile(r"dim_labels=(\w+)_(\w+)->(\w+)")
 _TARGET = re.compile(r'custom_call_target="([^"]+)"')
 # cuDNN's convolution custom-calls (XLA's GPU backend) and, for each, which of the forward
@@ -144,7 +145,8 @@ def conv_channels(hlo_text: str) -> list[dict]:
     cuDNN's convolution custom-calls (XLA:GPU: forward, fused bias+activation, the input and
     filter gradients) alike; `kind` names which. A custom-call's shapes are those of the forward
     convolution it belongs to, so a filter gradient's `x` is the forward input. A GPU module
-    convolution it cannot read raises, rather than pass a check on what it did not see."""
+    convolution it cannot read, or an unknown cuDNN convolution target, raises, as does a module whose
+    count of convolutions differs from those read: a check never passes on what it did not see."""
     shapes = {m.group(1): (m.group(2), _dims(m.group(3))) for m in _DEFINITION.finditer(hlo_text)}
     out = []
     for line in hlo_text.splitlines():
@@ -154,8 +156,10 @@ def conv_channels(hlo_text: str) -> list[dict]:
         name, result, op, operands, attributes = m.groups()
         if op == "custom-call":
             target = _TARGET.search(attributes)
-            if target is None or target.group(1) not in CUDNN_CONVOLUTIONS:
+            if target is None or not target.group(1).startswith("__cudnn$conv"):
                 continue
+            if target.group(1) not in CUDNN_CONVOLUTIONS:
+                raise ValueError(f"conv_channels does not know the cuDNN convolution {target.group(1)} ({name})")
             kind, roles = target.group(1), CUDNN_CONVOLUTIONS[target.group(1)]
         else:
             kind, roles = "convolution", ("x", "kernel", "y")
@@ -170,6 +174,9 @@ def conv_channels(hlo_text: str) -> list[dict]:
                         batch=x_shape[x_labels.index("b")],
                         channels=(x_shape[x_labels.index("f")], k_shape[k_labels.index("i")],
                                   k_shape[k_labels.index("o")], y_shape[y_labels.index("f")])))
+    expected = len(re.findall(r" convolution\(", hlo_text)) + len(_CUDNN_CONV_TARGET.findall(hlo_text))
+    if expected != len(out):
+        raise ValueError(f"conv_channels read {len(out)} of the module's {expected} convolutions")
     return out
 
 

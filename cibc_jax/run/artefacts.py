@@ -163,6 +163,43 @@ def video(path: str, frames: np.ndarray, frame_seconds: float) -> None:
     iio.imwrite(path, list(frames), extension=".gif", duration=max(10, round(frame_seconds * 100) * 10), loop=0)
 
 
+def clipped_text(fig) -> list[str]:
+    """The texts a matplotlib figure draws (titles, labels, legends, the tick labels in view) that
+    extend past its canvas: each would be cut off in the saved picture. Only what the renderer is
+    asked to draw counts: tick labels beyond the axis limits, hidden axes and axes turned off draw
+    nothing."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    drawn, draw_text = [], renderer.draw_text
+
+    def record(gc, x, y, s, prop, angle, ismath=False, mtext=None):
+        if mtext is not None and mtext not in drawn:
+            drawn.append(mtext)
+        return draw_text(gc, x, y, s, prop, angle, ismath=ismath, mtext=mtext)
+    renderer.draw_text = record
+    try:
+        fig.draw(renderer)
+    finally:
+        del renderer.draw_text
+    width, height = fig.canvas.get_width_height()
+    out = []
+    for text in drawn:
+        if not text.get_text().strip():
+            continue
+        box = text.get_window_extent(renderer)
+        if box.x0 < -0.5 or box.y0 < -0.5 or box.x1 > width + 0.5 or box.y1 > height + 0.5:
+            out.append(text.get_text())
+    return out
+
+
+def wrapped(text: str, width_inches: float, fontsize: float) -> str:
+    """`text` with each line broken at spaces to fit `width_inches` at `fontsize` points (a character
+    taken as 0.6 of the size: wider than the default sans font's average)."""
+    import textwrap
+    chars = max(20, int(width_inches * 72 / (0.6 * fontsize)))
+    return "\n".join(textwrap.fill(line, chars) for line in text.split("\n"))
+
+
 def transfer_grid(path: str, observations: np.ndarray, columns: dict[str, np.ndarray]) -> None:
     """A labelled grid: one row per observation (its newest RGB frame), then each named column
     (uint8 RGB images (B, H, W, 3), e.g. `agent.transfer_images`)."""
@@ -182,9 +219,13 @@ def transfer_grid(path: str, observations: np.ndarray, columns: dict[str, np.nda
             axes[i, j].set_yticks([])
             if i == 0:
                 axes[i, j].set_title(names[j], fontsize=8)
-    fig.suptitle("style transfer (SR): row i's content with per-channel statistics (colour, contrast) halfway to "
-                 "row B-1-i's;\ncontent transfer (CR): row B-1-i's content with row i's statistics "
-                 "(both through the transfer networks being trained)", fontsize=7)
+    says = {"style transfer (SR)": "style transfer (SR): row i's content with per-channel statistics (colour, "
+                                   "contrast) halfway to row B-1-i's",
+            "content transfer (CR)": "content transfer (CR): row B-1-i's content with row i's statistics"}
+    lines = [says[name] for name in columns if name in says]   # only the branches the grid shows
+    title = ";\n".join(lines) + (" (through the transfer networks being trained)" if lines else "")
+    if title:
+        fig.suptitle(wrapped(title, fig.get_figwidth() * 0.95, 7), fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

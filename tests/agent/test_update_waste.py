@@ -74,15 +74,23 @@ def test_cibc_images_are_made_only_inside_the_branches_of_its_steps(every):
     assert len(found) == (1 if transfer_every == adversary_every else 2)
 
 
-def test_cibc_update_is_the_same_with_images_made_in_the_branches():
-    cibc = agent.CIBC(agent.SAC(SACConfig(hidden_dim=32)), CIBCConfig(transfer_channels=8, transfer_every=1,
-                                                                        encoder_adv_every=1))
-    state = cibc.init(jax.random.PRNGKey(0), OBS, A)
-    images = jax.random.uniform(jax.random.PRNGKey(2), (B,) + OBS)
-    keys = jax.random.split(jax.random.PRNGKey(3), 3)
-    update = jax.jit(cibc.cibc_update)
-    eager = jax.jit(lambda s, x, *k: cibc.cibc_update(s, lambda: x, *k))
-    chex.assert_trees_all_equal(update(state, images, *keys), eager(state, images, *keys))
+@pytest.mark.parametrize("every", [(1, 1), (1, 2)])
+def test_cibc_update_is_the_update_with_the_images_made_first(every):
+    """The whole update, views made in the branches, equals (bit for bit) the update written the old
+    way: the base's view made first from the same key, then CIBC's steps on that array, then the base."""
+    from cibc_jax.agent.sac_losses import to_unit
+    cibc = agent.CIBC(agent.SAC(SACConfig(hidden_dim=32, augment="shift")),
+                      CIBCConfig(transfer_channels=8, transfer_every=every[0], encoder_adv_every=every[1]))
+    state, batch, key = cibc.init(jax.random.PRNGKey(0), OBS, A), _batch(), jax.random.PRNGKey(3)
+
+    def made_first(state, batch, key):
+        k_base, k_view, k_adversary, k_style, k_content = jax.random.split(key, 5)
+        images = to_unit(cibc.base.encoder_view(batch["obs"], k_view))
+        s, _ = cibc.cibc_update(state, images, k_adversary, k_style, k_content)
+        base, _ = cibc.base.update_at(s.base, batch, k_base, None)
+        return s.replace(base=base)
+    new, _ = jax.jit(cibc.update)(state, batch, key)
+    chex.assert_trees_all_equal(new, jax.jit(made_first)(state, batch, key))
 
 
 def _maps():
@@ -129,3 +137,31 @@ def test_a_convs_result_has_one_use_in_the_gradient(activation, uses):
     flat = [e for e in jaxpr.eqns if e.primitive.name == "conv_general_dilated"]
     forward = flat[0].outvars[0]
     assert _uses(jaxpr, forward) == uses   # the ReLU (a custom_jvp call), and jax.nn.relu's mask `gt`
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+@pytest.mark.parametrize("activation,reads_output", [(jax.nn.relu, False), (relu, True)])
+def test_the_compiled_backward_pass_reads_the_relus_output(activation, reads_output, dtype):
+    """After XLA's simplifier (which turns `max(a, 0) > 0` back into `a > 0`), every mask of the
+    compiled gradient of conv + bias -> ReLU still compares the ReLU's output, never the conv's."""
+    import re
+    x, w, b = jnp.ones((2, 8, 8, 3), dtype), jnp.ones((3, 3, 3, 4), dtype), jnp.ones((4,), dtype)
+    conv = lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), "VALID",  # noqa: E731
+                                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    loss = lambda w, b: jnp.sum(activation(conv(x, w) + b).astype(jnp.float32) ** 2)  # noqa: E731
+    text = re.sub(r", metadata=\{[^}]*\}", "", jax.jit(jax.grad(loss, argnums=(0, 1))).lower(w, b).compile().as_text())
+    made_by = dict(re.findall(r"(%[\w.-]+) = \S+ ([\w-]+)\(", text))
+    compared = [made_by.get(name, "parameter") for name in re.findall(r" compare\((%[\w.-]+),", text)]
+    assert compared, text
+    assert (set(compared) == {"maximum"}) == reads_output, compared
+
+
+@pytest.mark.parametrize("every", [(100, 100), (3, 5)])
+def test_the_views_made_in_two_conds_pass_key_reuse_checking(every):
+    """With a random view (SAC's shift) and the transfer and adversarial steps in conds of their own,
+    each cond makes the view; the second from a clone of the key, so JAX's key-reuse checker passes."""
+    cibc = agent.CIBC(agent.SAC(SACConfig(hidden_dim=32, augment="shift")),
+                      CIBCConfig(transfer_channels=8, transfer_every=every[0], encoder_adv_every=every[1]))
+    state = jax.eval_shape(lambda: cibc.init(jax.random.PRNGKey(0), OBS, A))
+    with jax.debug_key_reuse(True):
+        jax.jit(cibc.update).lower(state, _batch(), jax.random.key(0))

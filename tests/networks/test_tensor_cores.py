@@ -104,11 +104,18 @@ def test_layouts_are_exact_on_integer_values(layout, shape, kernel, strides, pad
 
 
 def _bf16_ulps(a, b):
-    """|a - b| in units of the last place of bf16 at max(|a|, |b|) (8 significant bits)."""
-    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
-    scale = np.maximum(np.abs(a), np.abs(b))
-    ulp = np.exp2(np.floor(np.log2(np.maximum(scale, np.finfo(np.float32).tiny))) - 7)
-    return np.abs(a - b) / ulp
+    """How many bfloat16 values lie between a and b, elementwise: their bit patterns as ordered
+    integers (sign and magnitude to one line; -0 and +0 the same), so a power of two is no exception."""
+    def ordered(x):
+        bits = np.asarray(x).astype(jnp.bfloat16).view(np.uint16).astype(np.int32)
+        return np.where(bits & 0x8000, -(bits & 0x7FFF), bits)
+    return np.abs(ordered(a) - ordered(b))
+
+
+def test_bf16_ulps_counts_representable_steps():
+    one = jnp.array([1.0, 2.0, 0.0, -1.0], jnp.bfloat16)
+    below = jnp.array([0.99609375, 1.984375, -0.0, -1.0078125], jnp.bfloat16)   # one step below 1, two below 2
+    np.testing.assert_array_equal(_bf16_ulps(one, below), [1, 2, 0, 1])
 
 
 @pytest.mark.parametrize("layout", ["pad", "s2d"])
@@ -260,3 +267,13 @@ def test_conv_channels_refuses_a_cudnn_call_it_cannot_read():
     text = _gpu_fixture("plain").replace("dim_labels=", "labels=", 1)
     with pytest.raises(ValueError, match="cudnn-conv-bias-activation.1"):
         conv_channels(text)
+
+
+def test_conv_channels_reads_names_without_percent_and_refuses_what_it_does_not_know():
+    text = _gpu_fixture("s2d")
+    assert [c["channels"] for c in conv_channels(text.replace("%", ""))] == [c["channels"] for c in conv_channels(text)]
+    with pytest.raises(ValueError, match="convForwardGraph"):      # a cuDNN conv target not in its table
+        conv_channels(text.replace('convForward"', 'convForwardGraph"'))
+    with pytest.raises(ValueError, match="read 3 of the module's 4"):  # a call its line pattern misses
+        conv_channels("\n".join(line.replace("custom-call(", "custom-call (") if "%cudnn-conv.2 =" in line else line
+                                 for line in text.splitlines()))

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from cibc_jax.run import artefacts
@@ -62,6 +63,56 @@ def test_transfer_grid_has_a_column_per_image_kind(tmp_path):
     path = str(tmp_path / "t.png")
     artefacts.transfer_grid(path, obs, columns)
     assert Image.open(path).size[0] > 3 * 16
+
+
+@pytest.mark.parametrize("kinds", [1, 2])
+def test_transfer_grid_title_fits_its_width_with_one_branch_or_both(tmp_path, monkeypatch, kinds):
+    """With one branch (the style or content ablation) the grid is two columns wide; its title wraps
+    to that width instead of running past both sides."""
+    import matplotlib.figure
+    clipped, titles, saved = [], [], matplotlib.figure.Figure.savefig
+
+    def spy(fig, *args, **kwargs):
+        clipped.extend(artefacts.clipped_text(fig))
+        titles.append(fig.get_suptitle())
+        return saved(fig, *args, **kwargs)
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    obs = np.random.default_rng(1).integers(0, 255, (4, 16, 16, 9), dtype=np.uint8)
+    columns = dict(list({"style transfer (SR)": obs[..., -3:], "content transfer (CR)": obs[..., :3]}.items())[:kinds])
+    artefacts.transfer_grid(str(tmp_path / "t.png"), obs, columns)
+    assert clipped == []
+    assert "style transfer (SR)" in titles[0] and ("content transfer (CR)" in titles[0]) == (kinds == 2)
+
+
+def test_clipped_text_finds_a_title_past_the_canvas():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.set_title("a title far wider than the two inches of this figure, cut off at both sides")
+    ax.set_xlabel("frames")
+    fig.tight_layout()
+    assert artefacts.clipped_text(fig) == ["a title far wider than the two inches of this figure, cut off at both sides"]
+    plt.close(fig)
+
+
+def test_clipped_text_counts_only_what_is_drawn():
+    """Tick labels beyond the axis limits, the title of hidden axes and the labels of axes turned off
+    exist as artists but are never drawn: no false alarm from them."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot([0, 10000, 20000], [1, 2, 3])   # matplotlib makes ticks at -2500 and 22500, outside the view
+    fig.tight_layout()
+    assert artefacts.clipped_text(fig) == []
+    hidden = fig.add_axes((0.9, 0.9, 0.1, 0.1))
+    hidden.set_title("a title of hidden axes, far wider than the figure it would be drawn in " * 3)
+    hidden.set_visible(False)
+    off = fig.add_axes((0.95, 0.0, 0.1, 0.1))
+    off.axis("off")
+    assert artefacts.clipped_text(fig) == []
+    plt.close(fig)
 
 
 def _axes_of(monkeypatch):

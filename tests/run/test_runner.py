@@ -695,3 +695,30 @@ def test_probe_reads_a_checkpoint_and_writes_its_record(full_run, colour_run, tm
     assert names == ["probe_2048_1_run.json", "probe_2048_2_run.json"]
     pair = [json.loads((both / n).read_text()) for n in names]
     assert all(p["pooled"]["states"] == 2 * 2 * 8 * 2 and len(p["paired"]) == 1 for p in pair)
+
+def test_every_picture_of_a_run_reads_whole(full_run, tmp_path, monkeypatch):
+    """curve.png, transfer.png (both drawn again from the tiny run: its rows, its final agents) and
+    eval.gif's first frame: no title, label, legend or tick text of a figure extends past its canvas
+    (matplotlib's window extents against the canvas, at each figure's saved size)."""
+    import matplotlib.figure
+
+    from cibc_jax.run import artefacts, finish
+
+    out, _ = full_run
+    clipped, saved = {}, matplotlib.figure.Figure.savefig
+
+    def spy(fig, path, *args, **kwargs):
+        clipped[os.path.basename(path)] = artefacts.clipped_text(fig)
+        return saved(fig, path, *args, **kwargs)
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    copy = str(tmp_path / "run")
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("checkpoints", "tb"))
+    artefacts.learning_curve(copy)
+    agent = make_agent(TINY)
+    fresh, env, _ = _fresh_carry(TINY, agent)
+    carry, _ = rd.RunDir(out).restore(fresh, TINY)
+    finish.final_artefacts(TINY, agent, env, carry, rd.RunDir(copy))
+    assert clipped == {rd.CURVE: [], rd.TRANSFER: []}
+    with Image.open(os.path.join(copy, rd.VIDEO)) as gif:
+        first = np.asarray(gif.convert("RGB"))
+    assert first.shape == (TINY.height, TINY.width, 3) and first.std() > 0   # a whole frame, not a blank one
