@@ -119,7 +119,6 @@ _DEFINITION = re.compile(r"(%?[\w.-]+) = (\w+)\[([\d,]*)\]")
 _ARRAY = re.compile(r"(\w+)\[([\d,]*)\]")
 _OPERAND = re.compile(r"(?:(\w+)\[([\d,]*)\]\S* )?(%?[\w.-]+)")
 _CONV_OP = re.compile(r"(%?[\w.-]+) = (.+?) (convolution|custom-call)\(([^)]*)\)(.*)")
-_CUDNN_CONV_TARGET = re.compile(r'custom_call_target="(__cudnn\$conv[^"]*)"')
 _LABELS = re.compile(r"dim_labels=(\w+)_(\w+)->(\w+)")
 _TARGET = re.compile(r'custom_call_target="([^"]+)"')
 # cuDNN's convolution custom-calls (XLA's GPU backend) and, for each, which of the forward
@@ -144,9 +143,9 @@ def conv_channels(hlo_text: str) -> list[dict]:
     convolution over the batch, the image channels sit there). `convolution` ops (XLA:CPU) and
     cuDNN's convolution custom-calls (XLA:GPU: forward, fused bias+activation, the input and
     filter gradients) alike; `kind` names which. A custom-call's shapes are those of the forward
-    convolution it belongs to, so a filter gradient's `x` is the forward input. A GPU module
-    convolution it cannot read, or an unknown cuDNN convolution target, raises, as does a module whose
-    count of convolutions differs from those read: a check never passes on what it did not see."""
+    convolution it belongs to, so a filter gradient's `x` is the forward input. A convolution it
+    cannot read, or an unknown cuDNN convolution target, raises, as does a module whose count of
+    convolutions differs from those read: a check never passes on what it did not see."""
     shapes = {m.group(1): (m.group(2), _dims(m.group(3))) for m in _DEFINITION.finditer(hlo_text)}
     out = []
     for line in hlo_text.splitlines():
@@ -174,7 +173,8 @@ def conv_channels(hlo_text: str) -> list[dict]:
                         batch=x_shape[x_labels.index("b")],
                         channels=(x_shape[x_labels.index("f")], k_shape[k_labels.index("i")],
                                   k_shape[k_labels.index("o")], y_shape[y_labels.index("f")])))
-    expected = len(re.findall(r" convolution\(", hlo_text)) + len(_CUDNN_CONV_TARGET.findall(hlo_text))
+    cudnn = [t for t in _TARGET.findall(hlo_text) if t.startswith("__cudnn$conv")]
+    expected = len(re.findall(r" convolution\(", hlo_text)) + len(cudnn)
     if expected != len(out):
         raise ValueError(f"conv_channels read {len(out)} of the module's {expected} convolutions")
     return out
