@@ -277,3 +277,22 @@ def test_conv_channels_reads_names_without_percent_and_refuses_what_it_does_not_
     with pytest.raises(ValueError, match="read 3 of the module's 4"):  # a call its line pattern misses
         conv_channels("\n".join(line.replace("custom-call(", "custom-call (") if "%cudnn-conv.2 =" in line else line
                                  for line in text.splitlines()))
+
+
+def test_conv_channels_reads_a_whole_gpu_compiled_update():
+    """The real thing, not an excerpt: the SAC base's update (B=512, bf16, s2d; 100 updates of
+    `update_many`) as XLA compiled it on an H100 (`experiments/hlo_dump.py`, jax 0.11.2, commit
+    2dc61bc). Every convolution is read, none is off a multiple of 8, and every forward one is
+    cuDNN's fused conv+bias+ReLU: the ReLU whose derivative reads its output leaves each conv
+    output one use, so the fusion applies."""
+    import gzip
+    import os
+    path = os.path.join(os.path.dirname(__file__), "hlo", "update_sac_s2d_bf16_h100.hlo.gz")
+    with gzip.open(path, "rt") as f:
+        text = f.read()
+    assert " convolution(" not in text
+    convs = conv_channels(text)
+    kinds = [c["kind"] for c in convs]
+    assert len(convs) == 38 and off_multiple(convs) == []
+    assert kinds.count("__cudnn$convBiasActivationForward") == 24 and "__cudnn$convForward" not in kinds
+    assert text.count('"activation_mode":"kRelu"') == 24
