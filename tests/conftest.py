@@ -11,6 +11,17 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # the helpers (
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # dm_control's reference renderer, headless
 warnings.filterwarnings("ignore", message=".*DISPLAY.*")
 
+# The tests compile far more than they run: XLA:CPU's LLVM at -O0 compiles their programs in about
+# 60% of the time (docs/BENCHMARKS.md, "Test lanes"). Only the machine code changes (no HLO pass, so
+# every compiled-program test reads what it read before), and with it the last bits of some floats:
+# the one test of pinned numbers runs its program at XLA's default level in a process of its own
+# (tests/golden/make_golden.py --first-row). CIBC_TEST_XLA_DEFAULT=1 keeps XLA's default everywhere.
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0",)
+DEFAULT_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")   # what the process was started with
+if os.environ.get("CIBC_TEST_XLA_DEFAULT") != "1":
+    from cibc_jax.xla_flags import merged  # noqa: E402  (imports os only: nothing has touched XLA)
+    os.environ["XLA_FLAGS"] = merged(DEFAULT_XLA_FLAGS, TEST_XLA_FLAGS)
+
 import jax  # noqa: E402
 
 # MJX compiles slowly on CPU; a persistent cache lets tests that jit the same program

@@ -2,6 +2,9 @@
 
     python tests/golden/make_golden.py             # a new agent: the run's rows, other machines' rows dropped
     python tests/golden/make_golden.py --machine   # the same agent on another kind of CPU: add its first row
+    python tests/golden/make_golden.py --first-row # print the first train row only (the pinned test's run)
+
+The first train row is logged at iteration 64 (33 updates); `--first-row` trains to there only.
 """
 import json
 import os
@@ -35,7 +38,21 @@ def cpu_name() -> str:
     return f"{model} ({vector})"
 
 
+FIRST_ROW_ITERATIONS = 64
+
+
+def first_row() -> dict:
+    """The tiny run's first train row, trained only as far as it (the rest of the run cannot change it)."""
+    out = os.path.join(tempfile.mkdtemp(), "run")
+    result = runner.train(TINY, out, progress=False, say=lambda _: None, tensorboard=False,
+                          stop_after_iterations=FIRST_ROW_ITERATIONS)
+    return next(r for r in without_timings(result.rows) if r["kind"] == "train")
+
+
 if __name__ == "__main__":
+    if "--first-row" in sys.argv[1:]:
+        print(json.dumps(first_row()))
+        sys.exit(0)
     out = os.path.join(tempfile.mkdtemp(), "run")
     rows = without_timings(runner.train(TINY, out, progress=False, say=lambda _: None).rows)
     path = os.path.join(here, f"tiny_default_jax{jax.__version__}.json")

@@ -53,11 +53,14 @@ def full_run(tmp_path_factory):
 def test_the_projection_comes_from_the_first_iteration_of_updates(full_run):
     """No time left is said during the random warm-up (its speed says nothing of the updates'); the
     projection follows the first timed iteration with updates, and says so. (The note a first
-    iteration says while it runs long is tested with the second agent below.)"""
+    iteration says while it runs long is tested with the second agent below; on a busy machine it
+    can come between the two here, and nothing else may.)"""
     notes = [m for m in SAID if m.startswith("note:")]
     warm = [i for i, m in enumerate(notes) if "warm-up done at frame 496" in m]   # iterations 0..30 of 16 frames: update 1 is in 31
     projected = [i for i, m in enumerate(notes) if "projected" in m]
-    assert len(warm) == 1 and len(projected) == 1 and projected[0] == warm[0] + 1
+    assert len(warm) == 1 and len(projected) == 1 and projected[0] > warm[0]
+    between = notes[warm[0] + 1:projected[0]]
+    assert all(m.startswith("note: the first iteration of updates is still running after") for m in between), between
     assert "over the first 1 iteration(s) with updates" in notes[projected[0]]
 
 
@@ -77,13 +80,23 @@ def _pinned_mismatches(row: dict, pinned: dict) -> list[str]:
 
 def test_default_agent_metrics_are_pinned(full_run):
     """CIBC on SAC, the default, reproduces the recorded metrics of this tiny run (the first
-    train row: 33 updates, 3 transfer steps). tests/golden/README.md says when to rewrite them."""
+    train row: 33 updates, 3 transfer steps). tests/golden/README.md says when to rewrite them.
+    The row comes from a process of its own at XLA's default optimisation level (the tests' own
+    -O0, tests/conftest.py, changes the last bits that 33 updates amplify); the same row in this
+    process's run shows that nothing but those bits differs there."""
     path = os.path.join(TESTS, "golden", f"tiny_default_jax{jax.__version__}.json")
     if not os.path.exists(path):
         pytest.skip(f"no pinned metrics for jax {jax.__version__}")
     with open(path) as f:
         golden = json.load(f)
-    row = without_timings(full_run[1].rows)[0]
+    from conftest import DEFAULT_XLA_FLAGS
+    proc = subprocess.run([sys.executable, os.path.join(TESTS, "golden", "make_golden.py"), "--first-row"],
+                          env=dict(os.environ, XLA_FLAGS=DEFAULT_XLA_FLAGS), capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    here = without_timings(full_run[1].rows)[0]
+    assert here.keys() == row.keys() and here["updates"] == row["updates"] == 33
     # XLA:CPU's code differs by instruction set, and 33 updates amplify its rounding: one row per kind
     # of machine on record (README), each matched within 2e-3 relative; an agent change moves every
     # metric by percents, away from all of them.
@@ -125,10 +138,11 @@ def test_while_chunks_run_a_first_signal_is_acknowledged_and_a_second_stops_now(
         return wait(tree, *args, **kwargs)
     monkeypatch.setattr(runner.stopping, "wait", signalled_wait)
     out = str(tmp_path / "run")
+    before = signal.getsignal(signal.SIGINT)   # SIG_IGN where pytest was started in the background
     with pytest.raises(runner.stopping.StopNow):
         runner.train(TINY, out, progress=False, say=lambda _: None, tensorboard=False)
     assert sent and "SIGINT: stopping after this chunk" in capsys.readouterr().err
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the handlers are given back
+    assert signal.getsignal(signal.SIGINT) is before   # the handlers are given back
     prepare.prepare(TINY, out, runner.make_agent(TINY), resume=True, devices="all")
 
 
