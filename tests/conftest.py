@@ -17,10 +17,16 @@ warnings.filterwarnings("ignore", message=".*DISPLAY.*")
 # the one test of pinned numbers runs its program at XLA's default level in a process of its own
 # (tests/golden/make_golden.py --first-row). CIBC_TEST_XLA_DEFAULT=1 keeps XLA's default everywhere.
 TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0",)
-DEFAULT_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")   # what the process was started with
+
+
+def default_xla_flags() -> str:
+    """XLA_FLAGS without the tests' own flags: what a process at XLA's default level is given."""
+    return " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in TEST_XLA_FLAGS)
+
+
 if os.environ.get("CIBC_TEST_XLA_DEFAULT") != "1":
     from cibc_jax.xla_flags import merged  # noqa: E402  (imports os only: nothing has touched XLA)
-    os.environ["XLA_FLAGS"] = merged(DEFAULT_XLA_FLAGS, TEST_XLA_FLAGS)
+    os.environ["XLA_FLAGS"] = merged(os.environ.get("XLA_FLAGS", ""), TEST_XLA_FLAGS)
 
 import jax  # noqa: E402
 

@@ -89,9 +89,9 @@ def test_default_agent_metrics_are_pinned(full_run):
         pytest.skip(f"no pinned metrics for jax {jax.__version__}")
     with open(path) as f:
         golden = json.load(f)
-    from conftest import DEFAULT_XLA_FLAGS
+    from conftest import default_xla_flags
     proc = subprocess.run([sys.executable, os.path.join(TESTS, "golden", "make_golden.py"), "--first-row"],
-                          env=dict(os.environ, XLA_FLAGS=DEFAULT_XLA_FLAGS), capture_output=True, text=True,
+                          env=dict(os.environ, XLA_FLAGS=default_xla_flags()), capture_output=True, text=True,
                           timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     row = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -695,10 +695,12 @@ def test_probe_reads_a_checkpoint_and_writes_its_record(full_run, colour_run, tm
         assert set(record["summary"][kind]) == layers
     for kind in ("trained", "initial"):
         assert len(record["per_seed"][kind]) == TINY.seeds and set(record["per_seed"][kind][0]) == layers
-    # The initial encoders are the run's own first agents (what evaluation 0 ran).
+    # The initial encoders are the run's own first agents (what evaluation 0 ran): the same draw, to
+    # the last bits that two separately compiled programs may round differently (XLA:CPU at the
+    # tests' -O0 differs by ~1e-7; another key's draw differs by the weights' whole size).
     source = probe.load_source(out, None, lambda m: None)
     first, _, _ = _fresh_carry(TINY, make_agent(TINY))
-    chex.assert_trees_all_equal(jax.device_get(source["initial"]), jax.device_get(first.agents))
+    chex.assert_trees_all_close(jax.device_get(source["initial"]), jax.device_get(first.agents), rtol=1e-5, atol=1e-6)
     text = capsys.readouterr().out
     assert "style sensitivity" in text and "trained - initial" in text and "wrote" in text
     assert probe.main([out, "--checkpoint", "999"]) == 2 and "no checkpoint at 999 frames" in capsys.readouterr().err
