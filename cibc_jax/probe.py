@@ -125,11 +125,11 @@ def probe_runs(run_paths: list[str], frames: int | None = None, settings: ProbeS
                   "cibc": None if cfg.cibc is None else {"style": cfg.cibc.style, "content": cfg.cibc.content},
                   "train_colors": cfg.train_colors, "frames": source["frames"], "iteration": source["iteration"],
                   **dataclasses.asdict(settings), "probe_commit": commit, "pooled": described,
-                  "states_from": [os.path.abspath(s["run"].path) for s in sources],
+                  "states_from": [s["run"].path for s in sources],
                   "per_seed": {kind: per_seed_figures(r) for kind, r in records_i.items()},
                   "summary": summarise(records_i, rng),
                   # Each other run by its folder's name and what it is (a record moved elsewhere is still found).
-                  "paired": [{"run": os.path.abspath(sources[j]["run"].path),
+                  "paired": [{"run": sources[j]["run"].path,
                               "name": os.path.basename(os.path.normpath(sources[j]["run"].path)),
                               "agent": sources[j]["cfg"].agent_name, "train_colors": sources[j]["cfg"].train_colors,
                               "cibc": sources[j]["cfg"].cibc is not None, "frames": sources[j]["frames"],

@@ -11,11 +11,12 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # the helpers (
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # dm_control's reference renderer, headless
 warnings.filterwarnings("ignore", message=".*DISPLAY.*")
 
-# The tests compile far more than they run: XLA:CPU's LLVM at -O0 compiles their programs in about
-# 60% of the time (docs/BENCHMARKS.md, "Test lanes"). Only the machine code changes (no HLO pass, so
-# every compiled-program test reads what it read before), and with it the last bits of some floats:
-# the one test of pinned numbers runs its program at XLA's default level in a process of its own
-# (tests/golden/make_golden.py --first-row). CIBC_TEST_XLA_DEFAULT=1 keeps XLA's default everywhere.
+# The tests compile far more than they run: XLA:CPU's LLVM at -O0 compiles the agents' programs in
+# 55-60% of the time (the MJX env tests barely change; docs/BENCHMARKS.md, "Test lanes"). Only the
+# machine code changes (the optimised HLO text is the same, so every compiled-program test reads what
+# it read before), and with it the rounding of floats, which the tiny run's 33 updates amplify to
+# percents: the one test of pinned numbers runs its program at XLA's default level in a process of
+# its own (tests/golden/make_golden.py --first-row). CIBC_TEST_XLA_DEFAULT=1 keeps XLA's default.
 TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0",)
 
 
@@ -25,8 +26,14 @@ def default_xla_flags() -> str:
 
 
 if os.environ.get("CIBC_TEST_XLA_DEFAULT") != "1":
-    from cibc_jax.xla_flags import merged  # noqa: E402  (imports os only: nothing has touched XLA)
+    # Importing cibc_jax imports jax but starts no backend; XLA reads XLA_FLAGS when the first one starts.
+    from cibc_jax.xla_flags import merged  # noqa: E402
     os.environ["XLA_FLAGS"] = merged(os.environ.get("XLA_FLAGS", ""), TEST_XLA_FLAGS)
+    try:   # a backend started already would ignore the flag while the cache key names it
+        from jax._src import xla_bridge as _bridge  # noqa: E402
+        assert not getattr(_bridge, "_backends", {}), "a JAX backend started before tests/conftest.py set XLA_FLAGS"
+    except ImportError:
+        pass
 
 import jax  # noqa: E402
 

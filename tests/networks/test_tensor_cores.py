@@ -283,8 +283,8 @@ def test_conv_channels_reads_a_whole_gpu_compiled_update():
     """The real thing, not an excerpt: the SAC base's update (B=512, bf16, s2d; 100 updates of
     `update_many`) as XLA compiled it on an H100 (`experiments/hlo_dump.py`, jax 0.11.2, commit
     2dc61bc). Every convolution is read, none is off a multiple of 8, and every forward one is
-    cuDNN's fused conv+bias+ReLU: the ReLU whose derivative reads its output leaves each conv
-    output one use, so the fusion applies."""
+    cuDNN's fused conv+bias+ReLU (`networks.activations.relu` leaves a conv's output one use, which
+    that fusion needs). A frozen module: it tests the reading of a real GPU program, not today's agent."""
     import gzip
     import os
     path = os.path.join(os.path.dirname(__file__), "hlo", "update_sac_s2d_bf16_h100.hlo.gz")

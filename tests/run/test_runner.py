@@ -81,9 +81,9 @@ def _pinned_mismatches(row: dict, pinned: dict) -> list[str]:
 def test_default_agent_metrics_are_pinned(full_run):
     """CIBC on SAC, the default, reproduces the recorded metrics of this tiny run (the first
     train row: 33 updates, 3 transfer steps). tests/golden/README.md says when to rewrite them.
-    The row comes from a process of its own at XLA's default optimisation level (the tests' own
-    -O0, tests/conftest.py, changes the last bits that 33 updates amplify); the same row in this
-    process's run shows that nothing but those bits differs there."""
+    The row comes from a process of its own at XLA's default optimisation level: the tests' own -O0
+    (tests/conftest.py) rounds differently, and 33 updates amplify that to percents, as large as an
+    agent change's; so this process's run is only checked to log the same row (its keys, 33 updates)."""
     path = os.path.join(TESTS, "golden", f"tiny_default_jax{jax.__version__}.json")
     if not os.path.exists(path):
         pytest.skip(f"no pinned metrics for jax {jax.__version__}")
@@ -139,6 +139,7 @@ def test_while_chunks_run_a_first_signal_is_acknowledged_and_a_second_stops_now(
     monkeypatch.setattr(runner.stopping, "wait", signalled_wait)
     out = str(tmp_path / "run")
     before = signal.getsignal(signal.SIGINT)   # SIG_IGN where pytest was started in the background
+    assert before in (signal.default_int_handler, signal.SIG_IGN)   # no earlier test left its handler
     with pytest.raises(runner.stopping.StopNow):
         runner.train(TINY, out, progress=False, say=lambda _: None, tensorboard=False)
     assert sent and "SIGINT: stopping after this chunk" in capsys.readouterr().err
