@@ -38,10 +38,10 @@ if os.environ.get("CIBC_TEST_XLA_DEFAULT") != "1":
 import jax  # noqa: E402
 
 # MJX compiles slowly on CPU; a persistent cache lets tests that jit the same program
-# (and later CI runs on the same machine) reuse it.
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("JAX_COMPILATION_CACHE_DIR",
-                                 os.path.join(os.path.dirname(__file__), "..", ".jax_cache")))
+# (and later CI runs on the same machine) reuse it. Set in the environment, so that every process a
+# test starts (the CLI, the damage matrix, the pinned row's run) shares it; JAX reads it from there.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".jax_cache"))
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 

@@ -608,7 +608,7 @@ def _tmpfs(path, size: str):
 
 
 def _cli(*args):
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "", PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")   # the suite's compilation cache: tests/conftest.py
     return subprocess.run([sys.executable, "-m", "cibc_jax.train", *args], capture_output=True, text=True, env=env,
                           timeout=900)
 
@@ -616,7 +616,7 @@ def _cli(*args):
 def _cli_filling_the_disk(disk: str, leave: int, *args):
     """The CLI, with the disk filled (a file) right after the run's checkpoint estimate passed, so that
     `leave` bytes are left: (return code, stderr)."""
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "", PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")   # the suite's compilation cache: tests/conftest.py
     proc = subprocess.Popen([sys.executable, "-m", "cibc_jax.train", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, env=env)
     lines = []
