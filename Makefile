@@ -9,11 +9,11 @@ PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 TASK   ?= walker_walk
 ARGS   ?=
-# XLA compiles with glibc's malloc ~20% slower than with tcmalloc (a TINY training program on 2 cores:
-# 34 -> 27 s; docs/BENCHMARKS.md, "Test lanes"); where Debian's libtcmalloc-minimal4 is installed the
+# XLA:CPU compiles with glibc's malloc ~20% slower than with tcmalloc (the tiny run's training program at
+# -O0 on 2 cores: 34 -> 27 s; docs/BENCHMARKS.md, "Test lanes"); where Debian's libtcmalloc-minimal4 is installed the
 # commands below preload it (allocation only: the same programs, the same numbers). `make ... MALLOC=` turns it off.
 TCMALLOC ?= $(firstword $(wildcard /usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4 /usr/lib/aarch64-linux-gnu/libtcmalloc_minimal.so.4 /usr/lib64/libtcmalloc_minimal.so.4))
-MALLOC  ?= $(if $(TCMALLOC),LD_PRELOAD=$(TCMALLOC) TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD=1099511627776)
+MALLOC  ?= $(if $(TCMALLOC),LD_PRELOAD=$(TCMALLOC))
 # Two pytest workers: XLA compiles on one core, and the tests are mostly compiling.
 WORKERS ?= 2
 PYTEST  = $(MALLOC) $(PY) -m pytest -q -n $(WORKERS) --dist loadfile --no-loadscope-reorder tests

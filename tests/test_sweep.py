@@ -176,8 +176,8 @@ def test_a_sweep_on_slurm_completes_and_a_requeued_job_ends_with_the_uninterrupt
         pairs = dict(zip(TINY_FLAGS[::2], TINY_FLAGS[1::2]))
         pairs.update({"--frames": "1024", "--compilation-cache": str(cache)})
         # The SAC base (the smallest real program: what is tested here is the jobs, not the agent).
-        cibc_only = ("--seeds", "--task", "--transfer-channels", "--transfer-every", "--encoder-adv-every")
-        flags = [x for k, v in pairs.items() if k not in cibc_only for x in (k, v)]
+        dropped = ("--seeds", "--task", "--transfer-channels", "--transfer-every", "--encoder-adv-every")
+        flags = [x for k, v in pairs.items() if k not in dropped for x in (k, v)]
         flags += ["--no-cibc", "--no-tensorboard", "--ignore-disk-space"]
         runs = tmp_path / "runs"
         args = ", ".join(f'"{a}"' for a in flags)
