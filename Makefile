@@ -14,9 +14,11 @@ ARGS   ?=
 # commands below preload it (allocation only: the same programs, the same numbers). `make ... MALLOC=` turns it off.
 TCMALLOC ?= $(firstword $(wildcard /usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4 /usr/lib/aarch64-linux-gnu/libtcmalloc_minimal.so.4 /usr/lib64/libtcmalloc_minimal.so.4))
 MALLOC  ?= $(if $(TCMALLOC),LD_PRELOAD=$(TCMALLOC))
+# The project's own commands run through it; the benches keep glibc (their figures compare across dates).
+PYRUN   = $(MALLOC) $(PY)
 # Two pytest workers: XLA compiles on one core, and the tests are mostly compiling.
 WORKERS ?= 2
-PYTEST  = $(MALLOC) $(PY) -m pytest -q -n $(WORKERS) --dist loadfile --no-loadscope-reorder tests
+PYTEST  = $(PYRUN) -m pytest -q -n $(WORKERS) --dist loadfile --no-loadscope-reorder tests
 
 .PHONY: help setup test test-fast test-sharding-py311 train evaluate probe bench bench-env bench-update bench-seeds bench-train clean
 
@@ -54,17 +56,17 @@ test-sharding-py311:
 	MUJOCO_GL=osmesa .venv311/bin/python -m pytest -q tests/program/test_sharding.py
 
 train: $(STAMP)
-	$(MALLOC) $(PY) -m cibc_jax.train --task $(TASK) $(ARGS)
+	$(PYRUN) -m cibc_jax.train --task $(TASK) $(ARGS)
 
 # make probe RUN=runs/walker_walk [ARGS='--checkpoint 100000 --colors easy']: the encoder's style bias
 probe: $(STAMP)
 	@test -n "$(RUN)" || { echo "error: name the run: make probe RUN=runs/NAME"; exit 2; }
-	$(MALLOC) $(PY) -m cibc_jax.probe $(RUN) $(ARGS)
+	$(PYRUN) -m cibc_jax.probe $(RUN) $(ARGS)
 
 # make evaluate RUN=runs/walker_walk [ARGS='--episodes 10 --video --video-size 256']
 evaluate: $(STAMP)
 	@test -n "$(RUN)" || { echo "error: name the run: make evaluate RUN=runs/NAME"; exit 2; }
-	$(MALLOC) $(PY) -m cibc_jax.evaluate $(RUN) $(ARGS)
+	$(PYRUN) -m cibc_jax.evaluate $(RUN) $(ARGS)
 
 bench: bench-env bench-update bench-seeds bench-train
 
