@@ -12,10 +12,12 @@ C++ threads print through `sys.excepthook` ("RuntimeError: Event loop is closed"
   (on the absl, orbax, tensorstore and asyncio loggers) are removed when the block ends, each
   dropping only a report whose traceback or source file is orbax's or TensorStore's;
 - no logger level, warning filter, stream or asyncio setting is changed;
-- a failure inside the block leaves TensorStore operations in flight whose completions would call
-  into orbax's closed event loops after the block: those loops alone (orbax's private, closed
-  ones, found through the futures still waiting on them) are made to drop such late calls
-  (`_quiet_abandoned_loops`), so nothing reports later and no process-wide hook is needed.
+- a failure inside the block leaves orbax's tasks behind, which could report after it: finished
+  ones whose exception nobody retrieved (asyncio says "never retrieved" when it collects them,
+  which may be long after, when the failure's traceback that holds them is dropped) have it
+  retrieved, and TensorStore operations still in flight, whose completions would call into
+  orbax's closed event loops, find those loops (orbax's private, closed ones alone) dropping such
+  late calls (`_settle_abandoned`); so nothing reports later and no process-wide hook is needed.
 """
 from __future__ import annotations
 
@@ -156,30 +158,32 @@ def _orbax_task(task) -> bool:
     return code is not None and _theirs(code.co_filename)
 
 
-def _quiet_abandoned_loops() -> int:
-    """orbax's closed event loops that its tasks still wait on (TensorStore operations a failure left
-    in flight): each is made to drop the calls those operations make when they complete
-    (`call_soon_threadsafe`, and `call_exception_handler` for their tasks' reports when collected).
-    Only closed loops with a pending task of orbax's code are touched; returns how many. Never
-    raises (the failure that led here is what the caller must see)."""
+def _settle_abandoned() -> int:
+    """What a failed orbax operation left behind, made silent: each finished task of orbax's code
+    whose exception nobody retrieved (its gather stopped at the first failure) has it retrieved, so
+    that collecting the task later says nothing; each of orbax's closed event loops that one of its
+    tasks still waits on (TensorStore operations in flight) is made to drop the calls those
+    operations make when they complete (`call_soon_threadsafe`, and `call_exception_handler` for
+    their tasks' reports when collected). Only orbax's tasks and the closed loops holding them are
+    touched; returns how many loops. Never raises (the failure that led here is what the caller
+    must see)."""
+    loops = set()
     try:
-        loops = set()
         for obj in gc.get_objects():
             try:
-                if not isinstance(obj, asyncio.Future) or obj.done():
+                if not isinstance(obj, asyncio.Task) or not _orbax_task(obj):
                     continue
-                loop = obj.get_loop()
-            except Exception:   # a dead weak proxy, a future without a loop
+                if obj.done():
+                    if not obj.cancelled():
+                        obj.exception()   # marks it retrieved
+                elif obj.get_loop().is_closed():
+                    loops.add(obj.get_loop())
+            except Exception:   # a task of a loop in another state; nothing to settle
                 continue
-            if loop.is_closed():
-                loops.add(loop)
-        quieted = 0
         for loop in loops:
-            if any(not t.done() and _orbax_task(t) for t in asyncio.all_tasks(loop)):
-                loop.call_soon_threadsafe = _drop_call
-                loop.call_exception_handler = _drop_call
-                quieted += 1
-        return quieted
+            loop.call_soon_threadsafe = _drop_call
+            loop.call_exception_handler = _drop_call
+        return len(loops)
     except Exception:
         return 0
 
@@ -192,7 +196,7 @@ def contained():
     try:
         yield
     except BaseException:
-        _quiet_abandoned_loops()
+        _settle_abandoned()
         gc.collect()   # their collected tasks report now, while the filters hold
         raise
     finally:

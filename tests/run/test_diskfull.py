@@ -98,7 +98,15 @@ def full(self, path, *args, **kwargs):   # orbax's reports of the fault, then Te
     # a user's file whose path merely names orbax is not orbax's
     in_orbax("def f():\n    logging.getLogger('absl').error('a user of orbax_stuff during the save')\n",
              "/home/me/orbax_stuff/train.py")()
-    raise orbax_error()
+    # one of its background writes failed and nobody retrieved it (its gather stopped first); the
+    # task outlives the save in the failure's traceback, so it is collected after the block ends
+    loop = asyncio.new_event_loop()
+    write = loop.create_task(in_orbax("async def f():\n    raise OSError('a background write failed')\n")())
+    loop.run_until_complete(asyncio.sleep(0))
+    loop.close()
+    error = orbax_error()
+    error.write = write
+    raise error
 ocp.StandardCheckpointer.save = full
 try:
     checkpoints.save(directory, tree, 64, {"frames": 1024}, keep=2)
@@ -142,6 +150,7 @@ def test_a_failed_save_leaves_no_partial_folder_and_quiets_orbax_alone_while_it_
     assert "another thread's output during the save" in out and "another absl user during the save" in err
     assert "a user of orbax_stuff during the save" in err
     assert "writing failed at length" not in err and "Event loop is closed" not in err, err
+    assert "a background write failed" not in err and err.count("never retrieved") == 1, err   # the unrelated task's
     assert err.count("ValueError: RESOURCE_EXHAUSTED") == 1, err   # the one raised after the save, in full
     assert "ZeroDivisionError" in err and "KeyError: 'an unrelated task'" in err and "an unrelated asyncio error" in err
 
