@@ -28,12 +28,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from cibc_jax import train as cli  # noqa: E402
 from cibc_jax.run import driver as runner
 from cibc_jax.run import run_dir as rd  # noqa: E402
-from cibc_jax.config import SACConfig, TrainConfig  # noqa: E402
-from tiny import as_logged  # noqa: E402
+from tiny import SMALL, as_logged  # noqa: E402
 
-RUN = TrainConfig(task="cartpole_balance", action_repeat=8, frames=800, seeds=1, num_envs=2, init_steps=32,
-                  batch_size=16, replay_capacity=1000, updates_per_step=0.5, eval_every=400, eval_episodes=1,
-                  ckpt_every=200, keep_checkpoints=2, height=32, width=32, agent=SACConfig(hidden_dim=32), cibc=None)
+RUN = SMALL   # the SAC base at its smallest (tests/tiny.py)
 LONGER = dataclasses.replace(RUN, frames=1600)
 
 

@@ -15,7 +15,7 @@ import pytest
 import submitit  # noqa: F401  (imported here, not under a test's capture: its logger keeps the stderr it finds)
 
 from cibc_jax import sweep
-from tiny import TINY_FLAGS, as_logged
+from tiny import SMALL_FLAGS, as_logged
 
 
 def _write(path, text):
@@ -172,11 +172,11 @@ def test_a_sweep_on_slurm_completes_and_a_requeued_job_ends_with_the_uninterrupt
     from cibc_jax.run import run_dir as rd
     with _slurm(tmp_path / "slurm") as env:
         monkeypatch.setenv("SLURM_CONF", env["SLURM_CONF"])
-        cache = tmp_path / "cache"   # the second and third runs load the first's programs
-        pairs = dict(zip(TINY_FLAGS[::2], TINY_FLAGS[1::2]))
-        pairs.update({"--frames": "1024", "--compilation-cache": str(cache)})
-        # The SAC base (the smallest real program: what is tested here is the jobs, not the agent).
-        dropped = ("--seeds", "--task", "--transfer-channels", "--transfer-every", "--encoder-adv-every")
+        # The SAC base at its smallest (the jobs are under test, not the agent), in the suite's
+        # compilation cache: tests/corrupt_resume.py compiles the same programs earlier in the suite.
+        pairs = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]))
+        pairs.update({"--compilation-cache": os.environ["JAX_COMPILATION_CACHE_DIR"]})
+        dropped = ("--seeds", "--task", "--no-cibc")   # the sweep gives the first two; the third stands alone
         flags = [x for k, v in pairs.items() if k not in dropped for x in (k, v)]
         flags += ["--no-cibc", "--no-tensorboard", "--ignore-disk-space"]
         runs = tmp_path / "runs"

@@ -11,7 +11,7 @@ from cibc_jax.run import driver as runner
 from cibc_jax.run import prepare
 from cibc_jax.run import run_dir as rd
 from cibc_jax.config import CIBCConfig, CURLConfig, DrQV2Config, SACConfig, TrainConfig
-from tiny import TINY, TINY_FLAGS
+from tiny import SMALL, SMALL_FLAGS, TINY, TINY_FLAGS
 
 HERE = os.path.dirname(__file__)
 
@@ -29,6 +29,7 @@ def test_every_config_field_is_a_flag_with_its_default():
 def test_flags_build_the_config():
     args = vars(cli.build_parser().parse_args(TINY_FLAGS))
     assert cli.config_from_flags(args) == TINY
+    assert cli.config_from_flags(vars(cli.build_parser().parse_args(SMALL_FLAGS))) == SMALL
     args = vars(cli.build_parser().parse_args(["--no-style", "--bf16", "--style-alpha", "0.5", "--critic-lr", "2e-4"]))
     cfg = cli.config_from_flags(args)
     assert not cfg.cibc.style and cfg.cibc.content and cfg.agent.compute_dtype == "bfloat16"

@@ -17,6 +17,18 @@ TINY_FLAGS = ["--task", "cartpole_balance", "--action-repeat", "8", "--frames", 
               "--size", "32", "--hidden-dim", "64", "--transfer-channels", "8", "--transfer-every", "10",
               "--encoder-adv-every", "10"]
 
+# The SAC base at its smallest (1 seed, hidden 32, 50 iterations): for tests of the machinery
+# around a run (checkpoint damage, SLURM jobs), not of the agent. The flags are the same config, so
+# the programs that tests/corrupt_resume.py compiles are the ones a SLURM job of
+# tests/test_sweep.py finds in the suite's compilation cache.
+SMALL = TrainConfig(task="cartpole_balance", action_repeat=8, frames=800, seeds=1, num_envs=2, init_steps=32,
+                    batch_size=16, replay_capacity=1000, updates_per_step=0.5, eval_every=400, eval_episodes=1,
+                    ckpt_every=200, keep_checkpoints=2, height=32, width=32, agent=SACConfig(hidden_dim=32), cibc=None)
+SMALL_FLAGS = ["--task", "cartpole_balance", "--action-repeat", "8", "--frames", "800", "--seeds", "1", "--num-envs", "2",
+               "--init-steps", "32", "--batch-size", "16", "--replay-capacity", "1000", "--updates-per-step", "0.5",
+               "--eval-every", "400", "--eval-episodes", "1", "--ckpt-every", "200", "--keep-checkpoints", "2",
+               "--size", "32", "--hidden-dim", "32", "--no-cibc"]
+
 TIMINGS = {"seconds", "fps_per_seed", "logged_at", "device"}  # differ between otherwise identical runs
 
 
