@@ -20,7 +20,7 @@ PYRUN   = $(MALLOC) $(PY)
 WORKERS ?= 2
 PYTEST  = $(PYRUN) -m pytest -q -n $(WORKERS) --dist loadfile --no-loadscope-reorder tests
 
-.PHONY: help setup test test-fast test-sharding-py311 train evaluate probe bench bench-env bench-update bench-seeds bench-train clean
+.PHONY: help setup test test-fast test-py311 test-sharding-py311 train evaluate probe bench bench-env bench-update bench-seeds bench-train clean
 
 help:
 	@echo "make setup              create $(VENV) and install cibc_jax[dev] (pinned by constraints.txt)"
@@ -29,7 +29,7 @@ help:
 	@echo "make probe RUN=runs/NAME [ARGS='--colors easy']  the encoder's style bias from the newest checkpoint"
 	@echo "make test               the whole test suite (what CI runs; times: docs/BENCHMARKS.md, Test lanes)"
 	@echo "make test-fast          the tests under ~10 s each"
-	@echo "make test-sharding-py311  the sharding test on Python 3.11 / jax 0.10.2 (CI runs it too)"
+	@echo "make test-py311         the several-device and several-process tests on Python 3.11 / jax 0.10.2 (CI runs them too)"
 	@echo "make bench              env, update, seed-loop and training benchmarks; JSON in bench_results/"
 
 $(STAMP): pyproject.toml constraints.txt constraints-py311.txt
@@ -49,11 +49,15 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	MUJOCO_GL=osmesa $(PYTEST) -m "not slow"
 
-# The sharding test on Python 3.11 / jax 0.10.2 (constraints-py311.txt): XLA:CPU of jax 0.11.2
-# segfaults compiling its forced 4-device program, so under 3.12 the module is skipped.
-test-sharding-py311:
+# The programs over several devices on Python 3.11 / jax 0.10.2 (constraints-py311.txt): XLA:CPU of
+# jax 0.11.2 segfaults compiling them (the forced 4-device program, the one over two processes'
+# devices), so under 3.12 those tests are skipped.
+PY311_TESTS = tests/program/test_sharding.py tests/run/test_processes.py
+test-py311:
 	$(MAKE) setup VENV=.venv311 PYTHON=python3.11
-	MUJOCO_GL=osmesa .venv311/bin/python -m pytest -q tests/program/test_sharding.py
+	MUJOCO_GL=osmesa $(MALLOC) .venv311/bin/python -m pytest -q $(PY311_TESTS)
+
+test-sharding-py311: test-py311
 
 train: $(STAMP)
 	$(PYRUN) -m cibc_jax.train --task $(TASK) $(ARGS)

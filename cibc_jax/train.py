@@ -23,7 +23,7 @@ from cibc_jax.config import AGENT_CONFIGS, CIBCConfig, ConfigError, TrainConfig,
 from cibc_jax.config.defaults import defaults_for
 
 _RUN_FLAGS = ("out", "resume", "overwrite", "devices", "progress", "size", "bf16", "list_tasks", "tensorboard",
-              "compilation_cache", "ignore_disk_space")
+              "compilation_cache", "ignore_disk_space", "coordinator", "num_processes", "process_id", "distributed")
 _CHOICE_FLAGS = ("agent", "cibc")
 
 
@@ -114,6 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
                           "written) does not fit the free space under --out")
     run.add_argument("--tensorboard", action=argparse.BooleanOptionalAction,
                      help="TensorBoard events in RUN/tb/ beside metrics.jsonl (default: on)")
+    hosts = p.add_argument_group("several processes (one run over several hosts; README: 'Several hosts')")
+    hosts.add_argument("--coordinator", metavar="HOST:PORT",
+                       help="process 0's address: every process of the run gives the same one")
+    hosts.add_argument("--num-processes", type=int, metavar="N", help="how many processes the run has")
+    hosts.add_argument("--process-id", type=int, metavar="I", help="this process's index, 0 to N-1 (0 writes the run)")
+    hosts.add_argument("--distributed", action="store_true",
+                       help="take the processes from the cluster (SLURM, Open MPI: JAX's own detection)")
     _add_fields(p.add_argument_group("training (TrainConfig)"), TrainConfig)
     agents = p.add_argument_group("agent")
     agents.add_argument("--agent", choices=list(AGENT_CONFIGS),
@@ -218,6 +225,17 @@ def _leave_now(line: str, code: int) -> None:
     os._exit(code)
 
 
+def _failed(line: str, code: int) -> int:
+    """Say the error's one line; returns the exit code, or, in a run of several processes, exits at once:
+    the distributed runtime's teardown would wait at its shutdown barrier for processes that are gone
+    or still running, then abort with a stack trace."""
+    from cibc_jax.run import processes
+    if processes.several():
+        processes.leave_now(line, code)
+    print(line, file=sys.stderr)
+    return code
+
+
 def main(argv=None) -> int:
     from cibc_jax.run import diskfull, extend, driver as runner, stopping
     from cibc_jax import xla_flags
@@ -234,6 +252,14 @@ def main(argv=None) -> int:
             print("note: PYTHONHASHSEED is not set: under jax < 0.11 the compile options in every program's "
                   "cache key differ between processes, so the cache never hits (set PYTHONHASHSEED=0; README: "
                   "'Compilation cache')", file=sys.stderr)
+    from cibc_jax.run import processes
+    try:
+        processes.initialize(args.get("coordinator"), args.get("num_processes"), args.get("process_id"),
+                             auto=args.get("distributed", False))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = args.get("resume") or args.get("out")
     try:
         if "resume" in args:
             out = args["resume"]
@@ -255,14 +281,16 @@ def main(argv=None) -> int:
                               tensorboard=args.get("tensorboard", True),
                               ignore_disk_space=args.get("ignore_disk_space", False))
     except (ConfigError, rd.RunDirError, rd.CheckpointError) as err:  # nothing usable to run from
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return _failed(f"error: {err}", 2)
     except diskfull.WriteError as err:  # a full disk, an unwritable or vanished place: what, where, how to go on
-        print(f"error: {err}; {resume_advice(out, err)}", file=sys.stderr)
-        return 2
+        return _failed(f"error: {err}; {resume_advice(out, err)}", 2)
     except runner.TrainingError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+        return _failed(f"error: {err}", 1)
+    except processes.Elsewhere as err:   # process 0 stopped the run before this one could start, or in a save
+        return _failed(f"error: {err}", err.code)
+    except processes.PeerLost as err:
+        return _failed(f"error: {err}; the newest checkpoint (if any) is kept: continue with the same commands "
+                       f"and --resume {out}", 1)
     except stopping.StopNow as stop:
         _leave_now(f"stopped at once by {stop}; the newest checkpoint (if any) is kept: continue with "
                    f"{python_command()} -m cibc_jax.train --resume {out}", stopping.exit_code(stop.signum))

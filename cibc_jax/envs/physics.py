@@ -51,7 +51,8 @@ class Simulator:
 
     def __init__(self, model: mujoco.MjModel, control_timestep: float):
         self.mj_model = model
-        self.model = mjx.put_model(model)
+        # On this process's first device: MJX's default, jax.devices()[0], is process 0's in a run of several.
+        self.model = mjx.put_model(model, device=jax.local_devices()[0])
         n = control_timestep / model.opt.timestep
         if abs(n - round(n)) > 1e-6:
             raise ValueError(f"control timestep {control_timestep} is not a multiple of the "

@@ -331,4 +331,4 @@ def maybe_start_evaluation(p: Parts, carry: Carry, agents, evals: Evals, env_sta
 
 def evaluations_in_flight(carry: Carry) -> bool:
     """Whether some cohort is still running (host side)."""
-    return bool(np.any(np.asarray(jax.device_get(carry.evals.index)) >= 0))
+    return bool(np.any(np.asarray(seeds.to_host(carry.evals.index)) >= 0))

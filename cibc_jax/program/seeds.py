@@ -111,6 +111,14 @@ def resolve_devices(devices: str | int, seeds: int, available: Sequence | None =
     """The devices to shard seeds over: 'all' (the most that divide the seeds) or a count,
     which must divide the seeds (no padding: a padded seed would cost a device for nothing)."""
     available = list(jax.devices() if available is None else available)
+    if jax.process_count() > 1:   # one program over every process's devices: each process steps its own seeds
+        if devices not in ("all", None) and str(devices) != str(len(available)):
+            raise ConfigError(f"--devices {devices}: a run of {jax.process_count()} processes uses all their "
+                              f"{len(available)} devices (--devices all)")
+        if seeds % len(available):
+            raise ConfigError(f"seeds {seeds} do not divide over the {len(available)} devices of the "
+                              f"{jax.process_count()} processes; use a multiple of {len(available)} seeds")
+        return available
     if devices not in ("all", None):
         count = int(devices) if str(devices).isdigit() else 0
         if count < 1:
@@ -126,6 +134,15 @@ def resolve_devices(devices: str | int, seeds: int, available: Sequence | None =
     while seeds % n:  # the largest count that divides the seeds
         n -= 1
     return available[:n]
+
+
+def to_host(tree):
+    """Device values -> numpy; with several processes every process gets every seed (a collective:
+    every process must call it at the same point)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
 
 
 def seed_mesh(devices: Sequence):

@@ -142,6 +142,23 @@ def recover_interrupted(directory: str, durably: bool = True) -> list[str]:
     return checkpoint_files.recover_interrupted(directory, durably)
 
 
+def _alone():
+    """orbax's multiprocessing options for a save or read that this process makes by itself. In a run
+    of several processes one process writes each checkpoint (from the gathered carry) and each reads
+    for itself (`run.processes`); orbax's default (every process takes part, with barriers across
+    all of them) would wait forever for processes that are not saving. One process: its default."""
+    import jax
+    import orbax.checkpoint as ocp
+    me = jax.process_index() if jax.distributed.is_initialized() else 0
+    return ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
+
+
+def standard_checkpointer():
+    """orbax's StandardCheckpointer for this process alone (`_alone`)."""
+    import orbax.checkpoint as ocp
+    return ocp.StandardCheckpointer(multiprocessing_options=_alone())
+
+
 def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int, durably: bool = True,
          root: str | None = None) -> str:
     """Write `tree` (by name) as the checkpoint of `iteration`, atomically and durably; keep the newest
@@ -168,7 +185,7 @@ def save(directory: str, tree: Any, iteration: int, meta: dict, keep: int, durab
                 durable.make_dir(directory, durably)   # not makedirs: a vanished run directory is an error
                 for path in glob.glob(glob.escape(tmp) + "*"):
                     shutil.rmtree(path)
-                with ocp.StandardCheckpointer() as ckpt:
+                with standard_checkpointer() as ckpt:
                     ckpt.save(tmp, arrays)
                 with open(os.path.join(tmp, META), "w") as f:
                     json.dump({**meta, "iteration": iteration, "empty_leaves": empty, "saved_at": time.time(),
@@ -281,7 +298,7 @@ def _read_metadata(path: str) -> dict:
     import orbax.checkpoint as ocp
 
     try:
-        with orbax_reports.contained(), ocp.StandardCheckpointer() as ckpt:
+        with orbax_reports.contained(), standard_checkpointer() as ckpt:
             found = ckpt.metadata(path)
             tree = getattr(getattr(found, "item_metadata", None), "tree", None)
             if tree is None:
@@ -325,13 +342,15 @@ def _read_arrays(path: str, template: Any, partial: bool = False) -> Any:
     try:
         with orbax_reports.contained():
             if partial:
-                with ocp.PyTreeCheckpointer() as ckpt:
+                alone = _alone()
+                with ocp.Checkpointer(ocp.PyTreeCheckpointHandler(multiprocessing_options=alone),
+                                      multiprocessing_options=alone) as ckpt:
                     restore_args = jax.tree.map(lambda a: ocp.ArrayRestoreArgs(restore_type=np.ndarray,
                                                                                dtype=a.dtype), abstract)
                     restored = ckpt.restore(path, args=ocp.args.PyTreeRestore(
                         item=abstract, restore_args=restore_args, partial_restore=True))
             else:
-                with ocp.StandardCheckpointer() as ckpt:
+                with standard_checkpointer() as ckpt:
                     restored = ckpt.restore(path, abstract)
     except Exception as err:
         raise UnreadableCheckpoint(path, reason(err)) from None

@@ -6,12 +6,11 @@ from __future__ import annotations
 import os
 import time
 
-import jax.numpy as jnp
 import numpy as np
 
 from cibc_jax.program import loop
 from cibc_jax.program.schedule import Schedule
-from cibc_jax.run import artefacts, diskfull, finish, stopping, timeleft
+from cibc_jax.run import artefacts, diskfull, finish, processes, stopping, timeleft
 from cibc_jax.run import run_dir as rd
 
 
@@ -86,10 +85,12 @@ class Host:
     rows, checkpoints and stops. `chunk` runs one chunk and says whether another follows."""
 
     def __init__(self, cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress,
-                 stop_after_iterations, agent=None):
+                 stop_after_iterations, agent=None, video_events=None):
         self.cfg, self.schedule, self.env, self.run, self.say, self.stop, self.events = (
             cfg, schedule, env, run, say, stop, events)
         self.agent = agent
+        # Whether evaluation videos go to TensorBoard: the same in every process (their gathers are collectives).
+        self.video_events = events is not None if video_events is None else video_events
         self.carry, self.checkpoint = carry, checkpoint
         self.accelerator = used[0].platform != "cpu"
         self.device_label = f"{used[0].platform} {used[0].device_kind}" + (f" x{len(used)}" if len(used) > 1 else "")
@@ -103,6 +104,7 @@ class Host:
         self.end = schedule.total_iterations if stop_after_iterations is None else min(
             schedule.total_iterations, self.iteration + stop_after_iterations)
         self.probing = None
+        self.stopped = False   # a stop asked of any process of the run (`processes.agree`), seen after a chunk
         if cfg.probe_every and agent is not None:   # the style-bias probe beside the evaluations
             from cibc_jax.probing.training import TrainingProbe
             self.probing = TrainingProbe(cfg, agent, schedule, {r["iteration"] for r in run.read_rows("probe")})
@@ -111,7 +113,8 @@ class Host:
         return self.iteration == self.schedule.total_iterations and not loop.evaluations_in_flight(self.carry)
 
     def result(self, complete: bool | None = None) -> finish.TrainResult:
-        return finish.TrainResult(out=self.run.path, rows=self.rows, stopped=self.stop.name,
+        stopped = self.stop.name or ("SIGTERM" if self.stopped else None)   # asked of another process: as SIGTERM
+        return finish.TrainResult(out=self.run.path, rows=self.rows, stopped=stopped,
                            complete=self.complete() if complete is None else complete,
                            frames=self.schedule.frames(self.iteration), checkpoint=self.checkpoint)
 
@@ -123,19 +126,20 @@ class Host:
         if not training and not (self.iteration == self.schedule.total_iterations
                                  and loop.evaluations_in_flight(self.carry)):
             return False
-        n = self._chunk_size(training)
+        n, _ = processes.agree(self._chunk_size(training), False)   # process 0's clock sets every process's chunk
         t0 = time.perf_counter()
-        self.carry = compiled(self.carry, jnp.int32(n), jnp.bool_(training))
+        self.carry = compiled(self.carry, np.int32(n), np.bool_(training))
         first_updates = training and not self.projected and self.iteration >= self.warm_end
         stopping.wait(self.carry.iteration,
                       on_poll=(lambda _: self._slow_first(t0, self.iteration)) if first_updates else None)
         seconds = time.perf_counter() - t0
         self.size, self.estimate = n, seconds / n
+        _, self.stopped = processes.agree(n, self.stop.requested)   # a stop of any process: all stop here
         if training:
             self._trained(n, seconds)
         self._log_rows(training, reset_stats)
         self._checkpoint_if_due(training)
-        return not self.stop.requested
+        return not self.stopped
 
     def _chunk_size(self, training: bool) -> int:
         """Iterations in the next chunk: never across an evaluation, checkpoint, the warm-up's end or the
@@ -199,9 +203,12 @@ class Host:
                             for m, name in enumerate(self.cfg.eval_colors)}})
             self.logged.add(int(index))
             self.last_eval = (float(np.nanmean(results[:, index])), s.frames(at))
-            if self.events is not None and int(np.asarray(finish.to_host(carry.evals.video_index))[0]) == int(index):
-                with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb"), root=self.run.path):
-                    self.events.episode(np.asarray(finish.to_host(carry.evals.video))[0], s.frames(at))
+            # (the gathers are collectives: every process makes them, whether it writes TensorBoard or not)
+            if self.video_events and int(np.asarray(finish.to_host(carry.evals.video_index))[0]) == int(index):
+                video = np.asarray(finish.to_host(carry.evals.video))[0]
+                if self.events is not None:
+                    with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb"), root=self.run.path):
+                        self.events.episode(video, s.frames(at))
         return rows
 
     def _log_rows(self, training: bool, reset_stats) -> None:
@@ -228,7 +235,7 @@ class Host:
             with diskfull.writing("TensorBoard events", os.path.join(self.run.path, "tb"), root=self.run.path):
                 self.events.rows(new_rows)
         self.rows += new_rows
-        if any(r["kind"] in ("eval", "probe") for r in new_rows):
+        if self.run.writes and any(r["kind"] in ("eval", "probe") for r in new_rows):
             with diskfull.writing(rd.CURVE, self.run.path):
                 artefacts.learning_curve(self.run.path)
 
@@ -237,12 +244,16 @@ class Host:
         s = self.schedule
         due = training and self.iteration in s.checkpoint_iterations and self.iteration < s.total_iterations
         paused = training and self.iteration == self.end < s.total_iterations
-        if due or self.stop.requested or self.complete() or paused:
+        if due or self.stopped or self.complete() or paused:
             if self.complete():   # before the final checkpoint: a run whose final checkpoint is whole has them
                 self.write_final_artefacts()
-            self.checkpoint = self.run.save(self.carry, self.iteration,
-                                            {"config": self.cfg.to_dict(), "frames": s.frames(self.iteration)},
-                                            self.cfg.keep_checkpoints)
+            meta = {"config": self.cfg.to_dict(), "frames": s.frames(self.iteration)}
+            if processes.several():   # every seed gathered to the host; process 0 writes, the others hear how it went
+                tree = finish.to_host(self.carry)
+                with processes.writer_first():
+                    self.checkpoint = self.run.save(tree, self.iteration, meta, self.cfg.keep_checkpoints)
+            else:
+                self.checkpoint = self.run.save(self.carry, self.iteration, meta, self.cfg.keep_checkpoints)
 
 
     def write_final_artefacts(self) -> None:
@@ -250,7 +261,7 @@ class Host:
         run = self.run
         with diskfull.writing(f"the final artefacts ({rd.VIDEO}, {rd.TRANSFER})", run.path):
             finish.final_artefacts(self.cfg, self.agent, self.env, self.carry, run)
-        if self.events is not None and os.path.isfile(run.file(rd.TRANSFER)):
+        if self.events is not None and run.writes and os.path.isfile(run.file(rd.TRANSFER)):
             from PIL import Image
             with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb"), root=run.path):
                 self.events.image("transfer", np.asarray(Image.open(run.file(rd.TRANSFER)).convert("RGB")),

@@ -13,7 +13,7 @@ from typing import Callable
 
 from cibc_jax.agent import make_agent
 from cibc_jax.config import TrainConfig
-from cibc_jax.run import chunks, diskfull, finish, prepare, stopping
+from cibc_jax.run import chunks, diskfull, finish, prepare, processes, stopping
 from cibc_jax.run import tensorboard as tb
 from cibc_jax.run.chunks import TrainingError  # noqa: F401  (re-exported: the library's error)
 from cibc_jax.run.finish import TrainResult  # noqa: F401  (re-exported)
@@ -29,8 +29,9 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
           ignore_disk_space: bool = False) -> finish.TrainResult:
     """Train (or continue) the run in `out`; returns what this call logged and where it stopped.
 
-    Seeds are sharded over `devices` ('all' or a count; multi-host: call
-    `jax.distributed.initialize()` first and every process runs this same function).
+    Seeds are sharded over `devices` ('all' or a count). Several processes (`processes.initialize`
+    first, e.g. the CLI's --coordinator): every process calls this same function; process 0 writes
+    the run directory, the others read it (`processes`).
     `stop_after_iterations` ends the call (with a checkpoint) after that many iterations.
     `overwrite` replaces a run of this project already in `out` (refused for a folder that holds
     none): it is set aside in one rename once every check has passed, and removed at this run's
@@ -43,7 +44,23 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     full disk, an unwritable place or a vanished directory later is a `diskfull.WriteError` (one line).
     """
     agent = agent or make_agent(cfg)
+    gate = processes.Gate()
+    gate.wait()   # a process other than 0: until process 0 has prepared the run directory (or says why not)
+    try:
+        result = _train(cfg, out, agent, resume, progress, devices, stop_after_iterations, overwrite, say,
+                        tensorboard, ignore_disk_space, gate)
+    except BaseException as err:
+        gate.fail(err)   # process 0 before the others could start: they stop with its line
+        raise
+    gate.open()
+    return result
+
+
+def _train(cfg, out, agent, resume, progress, devices, stop_after_iterations, overwrite, say, tensorboard,
+           ignore_disk_space, gate) -> finish.TrainResult:
     used, run, schedule, env = prepare.prepare(cfg, out, agent, resume, devices, overwrite)
+    if not processes.is_writer():
+        say = lambda _: None   # noqa: E731  (process 0 says it all)
     if used[0].platform == "cpu":
         say("note: no accelerator found, running on CPU; this is slow (shorten the run with --frames)")
     if cfg.replay_size < cfg.replay_capacity:
@@ -55,7 +72,7 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
         run.lock()   # before the build: a second process is refused at once
         try:
             return _train_under_lock(cfg, agent, used, run, schedule, env, resume, overwrite, progress,
-                                     stop_after_iterations, say, tensorboard, ignore_disk_space, stop)
+                                     stop_after_iterations, say, tensorboard, ignore_disk_space, stop, gate)
         finally:
             if run.holds_aside():   # ended before its first checkpoint: the run it was to replace comes back
                 finish.put_back(run, say)
@@ -63,7 +80,7 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
 
 
 def _train_under_lock(cfg, agent, used, run, schedule, env, resume, overwrite, progress, stop_after_iterations, say,
-                      tensorboard, ignore_disk_space, stop) -> finish.TrainResult:
+                      tensorboard, ignore_disk_space, stop, gate) -> finish.TrainResult:
     """The directory locked: recovery, the decisions that read it, the build, the room, the run."""
     try:
         for line in run.recover():
@@ -83,8 +100,8 @@ def _train_under_lock(cfg, agent, used, run, schedule, env, resume, overwrite, p
         except stopping.Abandoned:
             return finish.abandoned(run, schedule, resume, stop)
         replacing = overwrite and run.is_ours()
-        room = prepare.checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space, replacing=replacing,
-                               carry=fresh)
+        room = prepare.checkpoint_room(cfg, agent, env, run, schedule, used, ignore_disk_space or not run.writes,
+                                       replacing=replacing, carry=fresh)
     except BaseException:
         run.give_up()   # refused: what this start made (its lock file, folders) goes again
         raise
@@ -93,27 +110,28 @@ def _train_under_lock(cfg, agent, used, run, schedule, env, resume, overwrite, p
         say(f"note: the run in {run.path} is set aside as {run.aside} until this run's first checkpoint")
     say(room)
     return _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
-                         tensorboard, stop, fresh)
+                         tensorboard, stop, fresh, gate)
 
 
 def _train_locked(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say, tensorboard,
-                  stop, fresh=None):
+                  stop, fresh=None, gate=None):
     events = None
-    if tensorboard and tb.available():
+    if tensorboard and tb.available() and run.writes:
         with diskfull.writing("TensorBoard events", os.path.join(run.path, "tb"), root=run.path):
             events = tb.EventWriter(run.path, cfg.seeds)
     elif tensorboard:
         say("note: tensorboardX is not installed: no TensorBoard events (metrics.jsonl has every row)")
     try:
         return _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress,
-                                        stop_after_iterations, say, stop, events, fresh)
+                                        stop_after_iterations, say, stop, events, fresh, gate,
+                                        video_events=bool(tensorboard and tb.available()))
     finally:
         if events is not None:
             events.close()
 
 
 def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progress, stop_after_iterations, say,
-                             stop, events=None, fresh=None):
+                             stop, events=None, fresh=None, gate=None, video_events=False):
     """A run's whole life, as named steps: prepare or restore the carry, compile the chunk, run chunks
     until the end, a stop or `stop_after_iterations`, then the final artefacts."""
     for note in schedule.notes:
@@ -124,13 +142,15 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
     try:
         stop.message = None   # a stop now is final at once: the CLI's stop line is the only one
         carry, checkpoint = prepare.prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say, stop, fresh)
+        if gate is not None:
+            gate.open()   # the directory is ready (recovered, the config written, the carry read): the others read it now
         carry, compiled, reset_stats = prepare.compile_chunk(cfg, agent, used, env, layout, carry, say, stop)
     except stopping.Abandoned:   # a stop during the restore or the compile: nothing ran, nothing to save
         return finish.abandoned(run, schedule, resume, stop)
     finally:
         stop.message = stopping.StopRequests.MESSAGE
-    host = chunks.Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint, progress, stop_after_iterations,
-                 agent)
+    host = chunks.Host(cfg, schedule, env, run, used, say, stop, events, carry, checkpoint,
+                       progress and run.writes, stop_after_iterations, agent, video_events=video_events)
     if stop.requested:  # between the build and the first chunk: nothing ran
         return host.result(complete=False)
     try:

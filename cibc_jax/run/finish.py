@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -17,12 +16,7 @@ from cibc_jax.run import artefacts, stopping
 from cibc_jax.run import run_dir as rd
 
 
-def to_host(tree):
-    """Device values -> numpy; across processes (multi-host) every process gets all seeds."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-        return multihost_utils.process_allgather(tree, tiled=True)
-    return jax.device_get(tree)
+to_host = seeds.to_host   # device values -> numpy, every seed in every process
 
 
 @dataclasses.dataclass
@@ -60,10 +54,14 @@ def abandoned(run: rd.RunDir, schedule: Schedule, resume: bool, stop: stopping.S
 
 def final_artefacts(cfg: TrainConfig, agent, env, carry, run: rd.RunDir) -> None:
     evals = to_host(carry.evals)
-    artefacts.video(run.file(rd.VIDEO), np.asarray(evals.video)[0], env.control_timestep * env.action_repeat)
-    if not hasattr(agent, "pictures"):  # the optional picture hook (CIBC's transfer images)
+    pictures = hasattr(agent, "pictures")   # the optional picture hook (CIBC's transfer images)
+    if pictures:   # gathered in every process (collectives), drawn by the one that writes
+        first = seeds.first_seed(to_host(carry.agents), agent.shared_axes(carry.agents))
+        obs = np.asarray(to_host(carry.env_state.obs))[:4]
+    if not run.writes:
         return
-    first = seeds.first_seed(to_host(carry.agents), agent.shared_axes(carry.agents))
-    obs = np.asarray(to_host(carry.env_state.obs))[:4]
+    artefacts.video(run.file(rd.VIDEO), np.asarray(evals.video)[0], env.control_timestep * env.action_repeat)
+    if not pictures:
+        return
     columns = {name: np.asarray(image) for name, image in agent.pictures(first, jnp.asarray(obs)).items()}
     artefacts.transfer_grid(run.file(rd.TRANSFER), obs, columns)

@@ -9,14 +9,14 @@ import time
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 
 from cibc_jax import envs
 from cibc_jax.agent import check_agent
 from cibc_jax.config import ConfigError, TrainConfig, differences
 from cibc_jax.program import loop, programs, replay, seeds
 from cibc_jax.program.schedule import Schedule, make_schedule
-from cibc_jax.run import checkpoint_size, diskfull, extend, stopping
+from cibc_jax.run import checkpoint_size, diskfull, extend, follower, processes, stopping
 from cibc_jax.run import run_dir as rd
 
 
@@ -55,7 +55,10 @@ def prepare(cfg: TrainConfig, out: str, agent, resume: bool, devices, overwrite:
     env and memory. What depends on the directory's checkpoints is decided under its lock (`decide`)."""
     check_agent(agent)
     used = seeds.resolve_devices(devices, cfg.seeds)
-    run = rd.RunDir(out)
+    if processes.several() and cfg.probe_every:
+        raise ConfigError(f"--probe-every runs in one process only (this run has {processes.count()}); probe its "
+                          f"checkpoints afterwards with python -m cibc_jax.probe")
+    run = rd.RunDir(out) if processes.is_writer() else follower.FollowerView(out)
     run.check_usable()
     if resume and overwrite:
         raise ConfigError("--resume and --overwrite exclude each other")
@@ -211,7 +214,12 @@ def prepare_or_restore(cfg, agent, used, run, schedule, env, layout, resume, say
 def compile_chunk(cfg, agent, used, env, layout, carry, say, stop=None):
     """(the carry placed on the devices, the compiled chunk, the statistics reset) for this run."""
     from jax.sharding import PartitionSpec
-    carry = jax.device_put(carry, seeds.seed_shardings(carry, used))
+    if processes.several():   # each process holds every seed's values: each takes its own devices' part
+        host = jax.device_get(carry)   # (not device_put: its check that every process passed the same values fails on NaN)
+        carry = jax.tree.map(lambda x, s: jax.make_array_from_callback(np.shape(x), s, lambda index: np.asarray(x)[index]),
+                             host, seeds.seed_shardings(host, used))
+    else:
+        carry = jax.device_put(carry, seeds.seed_shardings(carry, used))
     specs = seeds.seed_specs(carry)
     chunk_fn = seeds.per_device(lambda s: loop.make_chunk(agent, env, layout.for_seeds(s)), cfg.seeds, used,
                                 (specs, PartitionSpec(), PartitionSpec()), specs, donate=(0,))
@@ -221,6 +229,6 @@ def compile_chunk(cfg, agent, used, env, layout, carry, say, stop=None):
     t0 = time.perf_counter()
     compiled = programs.cached("chunk", program_key(cfg, agent, layout, used) + (programs.avals(carry),),
                                lambda: stopping.in_thread(
-                                   lambda: chunk_fn.lower(carry, jnp.int32(1), jnp.bool_(True)).compile(), stop=stop))
+                                   lambda: chunk_fn.lower(carry, np.int32(1), np.bool_(True)).compile(), stop=stop))
     say(f"compiled in {time.perf_counter() - t0:.0f} s")
     return carry, compiled, reset_stats

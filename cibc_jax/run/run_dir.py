@@ -43,6 +43,8 @@ class RunDirError(RuntimeError):
 class RunDir:
     """A run directory at `path` (see the module docstring)."""
 
+    writes = True   # a process of a run that writes here (`follower.FollowerView`: one that only reads)
+
     def __init__(self, path: str):
         self.path = path
         self._lock_file = None

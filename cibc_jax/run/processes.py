@@ -1,0 +1,219 @@
+"""Several processes, one run (JAX's distributed runtime): starting it, who writes, what all agree on,
+and a dead process's bounded stop.
+
+Every process runs the same `train(cfg, out)`. The compiled chunk is one program over every process's
+devices (seeds split along the 'seed' mesh, `program.seeds`), so each process steps only its own
+seeds and nothing crosses devices inside a chunk. The host side is the same code in each, under
+three rules:
+
+- **process 0 alone touches the run directory** (the lock, recovery, the config, rows, TensorBoard,
+  the curve, the artefacts and the checkpoints); the others wait until it has prepared the directory
+  (`Gate`), then read it and write nothing (`follower.FollowerView`);
+- **what a process decides from its own clock or signals is agreed** (`agree`): a chunk's length is
+  process 0's, and a stop asked of any process stops them all after the same chunk;
+- **reads of the carry gather every seed to every process** (`program.seeds.to_host`), so every
+  process takes the same branches; a checkpoint is the gathered carry, written by process 0 with the
+  single-process protocol (atomic, durable), its outcome shared (`writer_first`).
+
+A process that dies: each collective of the others (the agreement after every chunk, the gathers)
+fails at once on the closed connection, and they stop with one `error:` line (`PeerLost`, exit 1)
+without the runtime's own teardown, which would abort with a stack trace. A process that hangs
+instead is declared dead by the coordination service after `HEARTBEAT_SECONDS`.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+from typing import Any, Callable
+
+import numpy as np
+
+from cibc_jax.config import ConfigError
+
+HEARTBEAT_SECONDS = 100   # JAX's default: a process silent this long is dead to the others
+SHUTDOWN_SECONDS = 60     # how long a process that ends waits for the others at the runtime's shutdown
+MESSAGE_BYTES = 1024      # the longest error line shared from process 0
+
+
+class PeerLost(RuntimeError):
+    """Another process of the run is gone (its collectives fail); this one stops."""
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
+               auto: bool = False) -> None:
+    """Join a run of several processes: `coordinator` HOST:PORT (process 0 serves there), the number of
+    processes and this one's index; or `auto` (--distributed), JAX's own detection (SLURM, Open MPI). Before any JAX
+    backend starts. ConfigError (one line) for flags that do not go together or a runtime that does not start."""
+    given = [coordinator is not None, num_processes is not None, process_id is not None]
+    if auto and any(given):
+        raise ConfigError("--distributed takes the processes from the cluster; drop --coordinator, "
+                          "--num-processes and --process-id")
+    if not auto and not any(given):
+        return
+    if not auto and not all(given):
+        raise ConfigError("several processes need all of --coordinator HOST:PORT, --num-processes N and --process-id I")
+    if not auto:
+        if ":" not in coordinator or not coordinator.rsplit(":", 1)[1].isdigit():
+            raise ConfigError(f"--coordinator must be HOST:PORT, got {coordinator!r}")
+        if num_processes < 1 or not 0 <= process_id < num_processes:
+            raise ConfigError(f"--process-id must be in 0..{num_processes - 1} for --num-processes {num_processes}, "
+                              f"got {process_id}")
+    import jax
+    if _backend_started():
+        raise ConfigError("a JAX backend started before the distributed runtime; initialize it first")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")   # CPU devices gather over TCP (GPUs: NCCL)
+    try:
+        if auto:
+            jax.distributed.initialize(heartbeat_timeout_seconds=HEARTBEAT_SECONDS,
+                                       shutdown_timeout_seconds=SHUTDOWN_SECONDS)
+        else:
+            jax.distributed.initialize(coordinator, num_processes, process_id,
+                                       heartbeat_timeout_seconds=HEARTBEAT_SECONDS,
+                                       shutdown_timeout_seconds=SHUTDOWN_SECONDS)
+    except (RuntimeError, ValueError) as err:
+        line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"the distributed runtime did not start ({line[:300]})") from None
+
+
+def _backend_started() -> bool:
+    try:
+        from jax._src import xla_bridge
+        return bool(getattr(xla_bridge, "_backends", {}))
+    except ImportError:
+        return False
+
+
+def count() -> int:
+    import jax
+    return jax.process_count()
+
+
+def index() -> int:
+    import jax
+    return jax.process_index()
+
+
+def several() -> bool:
+    return count() > 1
+
+
+def is_writer() -> bool:
+    """Whether this process writes the run directory (process 0; the only one of a one-process run)."""
+    return index() == 0
+
+
+def _collective(fn: Callable[[], Any]) -> Any:
+    """A collective, a failure of which means a peer is gone."""
+    try:
+        return fn()
+    except Exception as err:   # gloo/coordination errors come as ValueError/RuntimeError/XlaRuntimeError
+        line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise PeerLost(f"another process of this run stopped answering ({line[:200]})") from None
+
+
+def agree(length: int, stop: bool) -> tuple[int, bool]:
+    """(process 0's chunk length, whether any process was asked to stop): the same in every process."""
+    if not several():
+        return length, stop
+    from jax.experimental import multihost_utils
+    mine = np.asarray([length, int(bool(stop))], np.int64)
+    every = np.asarray(_collective(lambda: multihost_utils.process_allgather(mine)))
+    return int(every[0, 0]), bool(every[:, 1].any())
+
+
+def barrier(name: str) -> None:
+    if several():
+        from jax.experimental import multihost_utils
+        _collective(lambda: multihost_utils.sync_global_devices(name))
+
+
+def _encode(code: int, message: str) -> np.ndarray:
+    raw = message.encode("utf-8", "replace")[:MESSAGE_BYTES]
+    out = np.zeros(MESSAGE_BYTES + 8, np.uint8)
+    out[:8] = np.frombuffer(np.int64(code).tobytes(), np.uint8)
+    out[8:8 + len(raw)] = np.frombuffer(raw, np.uint8)
+    return out
+
+
+def _decode(buffer) -> tuple[int, str]:
+    buffer = np.asarray(buffer, np.uint8)
+    code = int(np.frombuffer(buffer[:8].tobytes(), np.int64)[0])
+    return code, bytes(buffer[8:]).rstrip(b"\0").decode("utf-8", "replace")
+
+
+class Elsewhere(RuntimeError):
+    """What process 0 raised, raised in the others: its one line, and the exit code its CLI gives."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+def exit_code_of(err: BaseException) -> int:
+    """The CLI's exit code for an error of process 0: 2 for bad input or a place that cannot be
+    written (the config, the run directory, a checkpoint, a full disk), 1 for anything else."""
+    from cibc_jax.run import checkpoints, diskfull, run_dir
+    return 2 if isinstance(err, (ConfigError, run_dir.RunDirError, checkpoints.CheckpointError,
+                                 diskfull.WriteError)) else 1
+
+
+def _share(code: int, message: str) -> tuple[int, str]:
+    from jax.experimental import multihost_utils
+    return _decode(_collective(lambda: multihost_utils.broadcast_one_to_all(_encode(code, message))))
+
+
+class Gate:
+    """Process 0 goes through a stretch of the run first (preparing the run directory); the others wait
+    at `wait` until it `open`s the gate, or `fail`s with an error, which they then raise (`Elsewhere`).
+    One process, or a gate already passed: every call does nothing."""
+
+    def __init__(self):
+        self.passed = not several()
+
+    def wait(self) -> None:
+        if self.passed or is_writer():
+            return
+        self.passed = True
+        code, message = _share(0, "")
+        if code:
+            raise Elsewhere(message, code)
+
+    def open(self) -> None:
+        if not self.passed and is_writer():
+            self.passed = True
+            _share(0, "")
+
+    def fail(self, err: BaseException) -> None:
+        if not self.passed and is_writer():
+            self.passed = True
+            line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            if exit_code_of(err) == 1 and not isinstance(err, (KeyboardInterrupt, SystemExit)):
+                line = f"process 0 failed: {type(err).__name__}: {line}"
+            _share(exit_code_of(err), line or "process 0 stopped")
+
+
+@contextlib.contextmanager
+def writer_first():
+    """`with writer_first(): ...` — process 0 runs the block (e.g. a checkpoint's save), then every process
+    learns how it went; the others skip nothing (their block writes nothing) and raise `Elsewhere` with
+    process 0's line where it failed. One process: the block alone."""
+    gate = Gate()
+    if is_writer():
+        try:
+            yield
+        except BaseException as err:
+            gate.fail(err)
+            raise
+        gate.open()
+    else:
+        yield
+        gate.wait()
+
+
+def leave_now(line: str, code: int) -> None:
+    """Say `line` and exit with `code` at once: a peer is gone, and the distributed runtime's own
+    teardown would wait on it and then abort with a stack trace."""
+    import sys
+    print(line, file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(code)
