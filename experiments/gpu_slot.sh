@@ -195,6 +195,8 @@ else
     [ -n "$line" ] || { stamp "nothing owed fits the ${left}s left"; break; }
     IFS=$'\t' read -r name record kind command <<< "$line"
     tried+=("$name")
+    # 20 s of the slot stay for packing the results; with less left than that, nothing more starts
+    [ $(( left - 20 )) -ge 1 ] || { stamp "only ${left}s left: $name and the rest wait for the next slot"; break; }
     stamp "owed $name (${left}s left) -> $record"
     run_owed "$name" "$record" "$kind" "$command" $(( left - 20 )) >> "$slot_res/slot.log" 2>&1
   done

@@ -44,7 +44,7 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     full disk, an unwritable place or a vanished directory later is a `diskfull.WriteError` (one line).
     """
     agent = agent or make_agent(cfg)
-    gate = processes.Gate()
+    gate = processes.Gate(note=processes.config_token(cfg) if processes.several() else "")
     gate.wait()   # a process other than 0: until process 0 has prepared the run directory (or says why not)
     try:
         result = _train(cfg, out, agent, resume, progress, devices, stop_after_iterations, overwrite, say,
@@ -145,6 +145,7 @@ def _train_answering_signals(cfg, agent, used, run, schedule, env, resume, progr
         if gate is not None:
             gate.open()   # the directory is ready (recovered, the config written, the carry read): the others read it now
         carry, compiled, reset_stats = prepare.compile_chunk(cfg, agent, used, env, layout, carry, say, stop)
+        processes.meet("compiled")   # all here before the first collective (gloo's context waits 30 s at most)
     except stopping.Abandoned:   # a stop during the restore or the compile: nothing ran, nothing to save
         return finish.abandoned(run, schedule, resume, stop)
     finally:

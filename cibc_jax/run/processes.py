@@ -127,20 +127,6 @@ def barrier(name: str) -> None:
         _collective(lambda: multihost_utils.sync_global_devices(name))
 
 
-def _encode(code: int, message: str) -> np.ndarray:
-    raw = message.encode("utf-8", "replace")[:MESSAGE_BYTES]
-    out = np.zeros(MESSAGE_BYTES + 8, np.uint8)
-    out[:8] = np.frombuffer(np.int64(code).tobytes(), np.uint8)
-    out[8:8 + len(raw)] = np.frombuffer(raw, np.uint8)
-    return out
-
-
-def _decode(buffer) -> tuple[int, str]:
-    buffer = np.asarray(buffer, np.uint8)
-    code = int(np.frombuffer(buffer[:8].tobytes(), np.int64)[0])
-    return code, bytes(buffer[8:]).rstrip(b"\0").decode("utf-8", "replace")
-
-
 class Elsewhere(RuntimeError):
     """What process 0 raised, raised in the others: its one line, and the exit code its CLI gives."""
 
@@ -157,9 +143,49 @@ def exit_code_of(err: BaseException) -> int:
                                  diskfull.WriteError)) else 1
 
 
-def _share(code: int, message: str) -> tuple[int, str]:
-    from jax.experimental import multihost_utils
-    return _decode(_collective(lambda: multihost_utils.broadcast_one_to_all(_encode(code, message))))
+WAIT_MS = 24 * 3600 * 1000   # how long a process waits for process 0 (a build, a restore, a save): a day
+
+
+def _client():
+    from jax._src import distributed
+    return distributed.global_state.client
+
+
+_gates = [0]   # every process makes its gates in the same order: the n-th gate has the same key in each
+
+
+def _next_key() -> str:
+    _gates[0] += 1
+    return f"cibc_jax/gate/{_gates[0]}"
+
+
+def _publish(key: str, code: int, message: str) -> None:
+    """Process 0 says how a stretch went (0: well; else the CLI's exit code and its line), through the
+    coordination service's key-value store: no device collective, so no collective timeout however
+    long the others waited (gloo's context, made by the first collective, waits 30 s at most)."""
+    _collective(lambda: _client().key_value_set(key, f"{int(code)}\n{message[:MESSAGE_BYTES]}"))
+
+
+def _hear(key: str) -> tuple[int, str]:
+    value = _collective(lambda: _client().blocking_key_value_get(key, WAIT_MS))
+    code, _, message = str(value).partition("\n")
+    return int(code), message
+
+
+def config_token(cfg) -> str:
+    """A short digest of a run's config: the gate's note, which every process must match."""
+    import hashlib
+    import json
+    return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def meet(name: str) -> None:
+    """Every process waits here for all the others (the coordination service's barrier, no device
+    collective): before the first collective after stretches whose length differs between processes
+    (process 0 prepares the directory first, each compiles for itself), so that gloo's context, which
+    the first collective makes, finds every process there. One process: nothing."""
+    if several():
+        _collective(lambda: _client().wait_at_barrier(f"cibc_jax/{name}", WAIT_MS))
 
 
 class Gate:
@@ -167,21 +193,26 @@ class Gate:
     at `wait` until it `open`s the gate, or `fail`s with an error, which they then raise (`Elsewhere`).
     One process, or a gate already passed: every call does nothing."""
 
-    def __init__(self):
+    def __init__(self, note: str = ""):
         self.passed = not several()
+        self.key = None if self.passed else _next_key()
+        self.note = note   # what process 0 says when the gate opens; the others must have the same
 
     def wait(self) -> None:
         if self.passed or is_writer():
             return
         self.passed = True
-        code, message = _share(0, "")
+        code, message = _hear(self.key)
         if code:
             raise Elsewhere(message, code)
+        if message != self.note:
+            raise ConfigError(f"process {index()} was given another config than process 0 (every process of "
+                              f"a run takes the same flags)")
 
     def open(self) -> None:
         if not self.passed and is_writer():
             self.passed = True
-            _share(0, "")
+            _publish(self.key, 0, self.note)
 
     def fail(self, err: BaseException) -> None:
         if not self.passed and is_writer():
@@ -189,7 +220,7 @@ class Gate:
             line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             if exit_code_of(err) == 1 and not isinstance(err, (KeyboardInterrupt, SystemExit)):
                 line = f"process 0 failed: {type(err).__name__}: {line}"
-            _share(exit_code_of(err), line or "process 0 stopped")
+            _publish(self.key, exit_code_of(err), line or "process 0 stopped")
 
 
 @contextlib.contextmanager

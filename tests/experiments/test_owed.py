@@ -178,7 +178,9 @@ def test_the_slot_uses_the_projects_environment_not_the_first_python3(repo, tmp_
 
 @pytest.mark.slow   # two slots, each with two run summaries and plots: ~20 s
 def test_slot_runs_what_is_owed_and_fits_in_order(repo):
-    r = _slot(repo, "60", "res")
+    # 300 s: ample for the three small entries on a loaded machine (they took 27, 19 and ~5 s there), and
+    # still far short of too_long's 600 minutes
+    r = _slot(repo, "300", "res")
     assert r.returncode == 0, r.stderr
     log = (repo / "res" / "slot.log").read_text()
     started = sorted(p.name[len("started_"):] for p in repo.glob("started_*"))
@@ -195,3 +197,13 @@ def test_slot_runs_what_is_owed_and_fits_in_order(repo):
     # RES mirrors the repository: the next slot sees these records as done and has nothing to run.
     r = _slot(repo, "60", "res")
     assert "nothing owed fits" in (repo / "res" / "slot.log").read_text().splitlines()[-2]
+
+
+def test_a_slot_with_less_than_its_packing_time_left_starts_nothing(repo):
+    """The last 20 s of a slot are for packing its results: an entry that fits the time left but not
+    that margin waits for the next slot (it never starts with a negative time limit)."""
+    r = _slot(repo, "15", "res")
+    assert r.returncode == 0, r.stderr
+    log = (repo / "res" / "slot.log").read_text()
+    assert "wait for the next slot" in log and "exit 125" not in log, log
+    assert not list(repo.glob("started_*"))

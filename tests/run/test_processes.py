@@ -124,3 +124,51 @@ def test_flags_for_several_processes_are_checked_in_one_line(capsys):
         assert cli.main([*TINY_FLAGS, "--out", "/nonexistent/x", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+
+
+class _Store:
+    """The coordination service's key-value store, as the gate uses it (one dict for every 'process')."""
+
+    def __init__(self):
+        self.values = {}
+
+    def key_value_set(self, key, value):
+        assert key not in self.values, key   # each gate's key is set once
+        self.values[key] = value
+
+    def blocking_key_value_get(self, key, timeout_in_ms):
+        assert timeout_in_ms >= 3600 * 1000   # a follower waits out process 0's build, restore or save
+        return self.values[key]
+
+
+def test_the_gate_carries_process_0s_outcome_and_config_digest(monkeypatch):
+    """Process 0 opens each gate with its config's digest or fails it with its line and exit code; a
+    follower with the same config passes, one given other flags stops with one line (a ConfigError),
+    and one behind a failed gate raises process 0's line with its code."""
+    from cibc_jax.config import ConfigError
+    from cibc_jax.run import processes
+    from tiny import TINY
+    import dataclasses
+    store = _Store()
+    monkeypatch.setattr(processes, "_client", lambda: store)
+    monkeypatch.setattr(processes, "several", lambda: True)
+    monkeypatch.setattr(processes, "_gates", [0])
+
+    def as_process(i):
+        monkeypatch.setattr(processes, "index", lambda: i)
+        monkeypatch.setattr(processes, "is_writer", lambda: i == 0)
+        monkeypatch.setattr(processes, "_gates", [0])   # every process counts its own gates from the start
+
+    same, other = processes.config_token(TINY), processes.config_token(dataclasses.replace(TINY, seed=7))
+    assert same != other and same == processes.config_token(dataclasses.replace(TINY))
+    as_process(0)
+    processes.Gate(note=same).open()
+    processes.Gate().fail(ConfigError("checkpoint x is unreadable"))
+    as_process(1)
+    processes.Gate(note=same).wait()   # the same config: passes
+    with pytest.raises(processes.Elsewhere) as failed:
+        processes.Gate().wait()
+    assert failed.value.code == 2 and str(failed.value) == "checkpoint x is unreadable"
+    as_process(1)
+    with pytest.raises(ConfigError, match="process 1 was given another config than process 0"):
+        processes.Gate(note=other).wait()
