@@ -401,3 +401,20 @@ def test_readers_recover_what_a_kill_left_when_no_trainer_is_there(tmp_path):
     lines = rd.RunDir(run.path).recover_when_idle()
     assert len(lines) == 1 and "kept its previous save (.old)" in lines[0]
     assert [it for it, _ in run.checkpoints()] == [32]
+
+
+def test_the_readmes_cpu_line_builds_the_measured_config():
+    """The README's CPU cartpole line (docs/BENCHMARKS.md, 'A CPU line that learns') parses to the
+    set-up measured there, and its schedule warns of nothing."""
+    import re
+    import shlex
+
+    from cibc_jax.program.schedule import make_schedule
+    from paths import REPO
+    readme = open(os.path.join(REPO, "README.md")).read()
+    [args] = re.findall(r"make train TASK=cartpole_balance ARGS='([^']*)'", readme)
+    cfg = cli.config_from_flags(vars(cli.build_parser().parse_args(["--task", "cartpole_balance", *shlex.split(args)])))
+    assert (cfg.agent_name, cfg.cibc, cfg.frames, cfg.seeds, cfg.action_repeat, cfg.height) == \
+        ("drqv2", None, 60000, 3, 8, 32)
+    assert (cfg.agent.std_steps, cfg.agent.lr, cfg.init_steps) == (2500, 3e-4, 250)
+    assert make_schedule(cfg).warnings == ()
