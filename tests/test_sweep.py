@@ -173,11 +173,11 @@ def test_a_sweep_on_slurm_completes_and_a_requeued_job_ends_with_the_uninterrupt
     with _slurm(tmp_path / "slurm") as env:
         monkeypatch.setenv("SLURM_CONF", env["SLURM_CONF"])
         # The SAC base at its smallest (the jobs are under test, not the agent), in the suite's
-        # compilation cache: tests/corrupt_resume.py compiles the same programs earlier in the suite.
-        pairs = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]))
+        # compilation cache: the damage matrix (tests/corrupt_resume.py) runs the same programs, and
+        # whichever of the two runs second takes them from the cache.
+        pairs = dict(zip(SMALL_FLAGS[::2], SMALL_FLAGS[1::2]))   # (the flag pairs; --no-cibc, alone at the end, is added below)
         pairs.update({"--compilation-cache": os.environ["JAX_COMPILATION_CACHE_DIR"]})
-        dropped = ("--seeds", "--task", "--no-cibc")   # the sweep gives the first two; the third stands alone
-        flags = [x for k, v in pairs.items() if k not in dropped for x in (k, v)]
+        flags = [x for k, v in pairs.items() if k not in ("--seeds", "--task") for x in (k, v)]   # the sweep gives them
         flags += ["--no-cibc", "--no-tensorboard", "--ignore-disk-space"]
         runs = tmp_path / "runs"
         args = ", ".join(f'"{a}"' for a in flags)

@@ -19,8 +19,8 @@ TINY_FLAGS = ["--task", "cartpole_balance", "--action-repeat", "8", "--frames", 
 
 # The SAC base at its smallest (1 seed, hidden 32, 50 iterations): for tests of the machinery
 # around a run (checkpoint damage, SLURM jobs), not of the agent. The flags are the same config, so
-# the programs that tests/corrupt_resume.py compiles are the ones a SLURM job of
-# tests/test_sweep.py finds in the suite's compilation cache.
+# tests/corrupt_resume.py and the SLURM jobs of tests/test_sweep.py compile the same programs, and
+# whichever runs second finds them in the suite's compilation cache.
 SMALL = TrainConfig(task="cartpole_balance", action_repeat=8, frames=800, seeds=1, num_envs=2, init_steps=32,
                     batch_size=16, replay_capacity=1000, updates_per_step=0.5, eval_every=400, eval_episodes=1,
                     ckpt_every=200, keep_checkpoints=2, height=32, width=32, agent=SACConfig(hidden_dim=32), cibc=None)

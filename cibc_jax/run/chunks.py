@@ -248,12 +248,10 @@ class Host:
             if self.complete():   # before the final checkpoint: a run whose final checkpoint is whole has them
                 self.write_final_artefacts()
             meta = {"config": self.cfg.to_dict(), "frames": s.frames(self.iteration)}
-            if processes.several():   # every seed gathered to the host; process 0 writes, the others hear how it went
-                tree = finish.to_host(self.carry)
-                with processes.writer_first():
-                    self.checkpoint = self.run.save(tree, self.iteration, meta, self.cfg.keep_checkpoints)
-            else:
-                self.checkpoint = self.run.save(self.carry, self.iteration, meta, self.cfg.keep_checkpoints)
+            # Several processes: every seed gathered to the host, process 0 writes, the others hear how it went.
+            tree = finish.to_host(self.carry) if processes.several() else self.carry
+            with processes.writer_first():
+                self.checkpoint = self.run.save(tree, self.iteration, meta, self.cfg.keep_checkpoints)
 
 
     def write_final_artefacts(self) -> None:

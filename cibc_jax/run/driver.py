@@ -44,7 +44,7 @@ def train(cfg: TrainConfig, out: str, *, agent=None, resume: bool = False, progr
     full disk, an unwritable place or a vanished directory later is a `diskfull.WriteError` (one line).
     """
     agent = agent or make_agent(cfg)
-    gate = processes.Gate(note=processes.config_token(cfg) if processes.several() else "")
+    gate = processes.Gate(note=processes.config_token(cfg))   # the others must have process 0's config
     gate.wait()   # a process other than 0: until process 0 has prepared the run directory (or says why not)
     try:
         result = _train(cfg, out, agent, resume, progress, devices, stop_after_iterations, overwrite, say,

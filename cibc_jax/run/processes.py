@@ -71,8 +71,12 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                                        heartbeat_timeout_seconds=HEARTBEAT_SECONDS,
                                        shutdown_timeout_seconds=SHUTDOWN_SECONDS)
     except (RuntimeError, ValueError) as err:
-        line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ConfigError(f"the distributed runtime did not start ({line[:300]})") from None
+        raise ConfigError(f"the distributed runtime did not start ({_first_line(err)[:300]})") from None
+
+
+def _first_line(err: BaseException) -> str:
+    """An error's first line, or its type's name where it says nothing."""
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
 
 def _backend_started() -> bool:
@@ -107,8 +111,7 @@ def _collective(fn: Callable[[], Any]) -> Any:
     try:
         return fn()
     except Exception as err:   # gloo/coordination errors come as ValueError/RuntimeError/XlaRuntimeError
-        line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise PeerLost(f"another process of this run stopped answering ({line[:200]})") from None
+        raise PeerLost(f"another process of this run stopped answering ({_first_line(err)[:200]})") from None
 
 
 def agree(length: int, stop: bool) -> tuple[int, bool]:
@@ -119,12 +122,6 @@ def agree(length: int, stop: bool) -> tuple[int, bool]:
     mine = np.asarray([length, int(bool(stop))], np.int64)
     every = np.asarray(_collective(lambda: multihost_utils.process_allgather(mine)))
     return int(every[0, 0]), bool(every[:, 1].any())
-
-
-def barrier(name: str) -> None:
-    if several():
-        from jax.experimental import multihost_utils
-        _collective(lambda: multihost_utils.sync_global_devices(name))
 
 
 class Elsewhere(RuntimeError):
@@ -217,7 +214,7 @@ class Gate:
     def fail(self, err: BaseException) -> None:
         if not self.passed and is_writer():
             self.passed = True
-            line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            line = _first_line(err)
             if exit_code_of(err) == 1 and not isinstance(err, (KeyboardInterrupt, SystemExit)):
                 line = f"process 0 failed: {type(err).__name__}: {line}"
             _publish(self.key, exit_code_of(err), line or "process 0 stopped")
